@@ -1,0 +1,51 @@
+"""Frozen dataclasses, one per stage: the single home of every default. Only pipeline.py, training/ and
+cli.py read them; library functions take keyword arguments."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from binseg._checks import InputError, check_frame_size, check_kernel
+from binseg.projection.grid import PIXEL_SIZE_RULES
+from binseg.types import DEFAULT_FRAME_SIZE, DEFAULT_PIXEL_SIZE
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    """Everything that turns a cloud into the network input; saved in every checkpoint so that training
+    and inference can never drift apart.
+
+    pixel_size : the paper's resolution factor r, metres per pixel.
+    pixel_size_rule : "paper" (r, or 2r when both sides exceed the frame), "auto" (smallest listed r that
+        fits the frame), "fixed" (r; crop what exceeds).
+    frame_size : network input side s_r, pixels, a multiple of 32.
+    fill_kernel : k of blur-k hole filling (odd).
+    roi : optional (x_min, x_max, y_min, y_max) in metres to project instead of the cloud's bounding box.
+    """
+
+    pixel_size: float = DEFAULT_PIXEL_SIZE
+    pixel_size_rule: str = "paper"
+    frame_size: int = DEFAULT_FRAME_SIZE
+    fill_kernel: int = 5
+    roi: tuple[float, float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pixel_size_rule not in PIXEL_SIZE_RULES:
+            raise InputError(f"pixel size rule must be one of {', '.join(PIXEL_SIZE_RULES)}, got {self.pixel_size_rule!r}")
+        if not self.pixel_size > 0:
+            raise InputError(f"pixel size must be a positive number of metres, got {self.pixel_size}")
+        check_frame_size(self.frame_size)
+        check_kernel(self.fill_kernel)
+        if self.roi is not None:
+            object.__setattr__(self, "roi", tuple(float(v) for v in self.roi))
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, record: dict) -> "PreprocessConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(record) - known
+        if unknown:
+            raise InputError(f"unknown preprocessing keys {sorted(unknown)}; expected {sorted(known)}")
+        return cls(**record)

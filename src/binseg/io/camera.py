@@ -1,0 +1,168 @@
+"""Camera files: pinhole intrinsics (JSON), camera-to-world extrinsics (JSON / NPY / text / PhoXi .tf),
+and depth image -> organized point cloud in the camera frame (x right, y down, z along the optical axis)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole camera: focal lengths and principal point in pixels; image size when known."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int | None = None
+    height: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise InputError(f"intrinsics {name} must be a positive number of pixels, got {value}")
+
+    def matrix(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    def to_json(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+                "width": self.width, "height": self.height}
+
+
+def read_intrinsics(path: str | Path) -> Intrinsics:
+    """JSON with fx, fy, cx, cy (optional width, height), a 3x3 "K", or PhoXi/autolab keys (_fx, ...)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"intrinsics file not found: {path}")
+    try:
+        record = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"intrinsics file {path} must be JSON with fx, fy, cx, cy, got unreadable text ({error})")
+    if not isinstance(record, dict):
+        raise InputError(f"intrinsics file {path} must hold a JSON object with fx, fy, cx, cy")
+    record = {key.lstrip("_"): value for key, value in record.items()}
+    if isinstance(record.get("K"), list):
+        matrix = np.asarray(record["K"], dtype=float).reshape(3, 3)
+        record.update(fx=matrix[0, 0], fy=matrix[1, 1], cx=matrix[0, 2], cy=matrix[1, 2])
+    missing = [key for key in ("fx", "fy", "cx", "cy") if key not in record]
+    if missing:
+        raise InputError(f"intrinsics file {path} must give fx, fy, cx, cy; missing {', '.join(missing)}")
+    size = {key: int(record[key]) for key in ("width", "height") if record.get(key) is not None}
+    return Intrinsics(float(record["fx"]), float(record["fy"]), float(record["cx"]), float(record["cy"]), **size)
+
+
+def _parse_matrix_text(text: str, path: Path) -> np.ndarray:
+    rows = []
+    names = 0
+    for line in text.splitlines():
+        fields = line.replace(",", " ").split()
+        if not fields:
+            continue
+        try:
+            rows.append([float(value) for value in fields])
+        except ValueError:
+            names += 1  # frame names, as in PhoXi/autolab .tf files
+    if names and len(rows) == 4 and [len(r) for r in rows] == [3, 3, 3, 3]:
+        # autolab RigidTransform .tf: translation, then the three rows of the rotation.
+        transform = np.eye(4)
+        transform[:3, 3] = rows[0]
+        transform[:3, :3] = rows[1:]
+        return transform
+    values = [value for row in rows for value in row]
+    if len(values) == 16:
+        return np.asarray(values).reshape(4, 4)
+    if len(values) == 12:
+        return np.vstack([np.asarray(values).reshape(3, 4), [0, 0, 0, 1]])
+    raise InputError(f"extrinsics file {path} must hold a 4x4 (or 3x4) matrix, got {len(values)} numbers")
+
+
+def read_extrinsics(path: str | Path) -> np.ndarray:
+    """Camera-to-world 4x4 transform T_world_from_cam (float64) from JSON, NPY or text.
+
+    JSON: a 4x4 nested list, or an object with "T_world_from_cam" / "matrix" / "T", or
+    "rotation" (3x3) plus "translation" (3,). Text: 16 or 12 numbers, or the autolab .tf layout.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"extrinsics file not found: {path}")
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npy":
+            matrix = np.load(path, allow_pickle=False)
+        elif suffix == ".json":
+            record = json.loads(path.read_text())
+            if isinstance(record, dict):
+                for key in ("T_world_from_cam", "matrix", "T", "transform"):
+                    if key in record:
+                        record = record[key]
+                        break
+                else:
+                    if "rotation" in record and "translation" in record:
+                        matrix = np.eye(4)
+                        matrix[:3, :3] = np.asarray(record["rotation"], dtype=float).reshape(3, 3)
+                        matrix[:3, 3] = np.asarray(record["translation"], dtype=float).reshape(3)
+                        record = matrix
+            matrix = np.asarray(record, dtype=float)
+        else:
+            matrix = _parse_matrix_text(path.read_text(), path)
+    except (ValueError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        if isinstance(error, InputError):
+            raise
+        raise InputError(f"extrinsics file {path} must hold a 4x4 matrix, got unreadable content ({error})")
+    return check_transform(matrix, f"extrinsics {path}")
+
+
+def check_transform(matrix, name: str = "transform") -> np.ndarray:
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if matrix.shape == (3, 4):
+        matrix = np.vstack([matrix, [0, 0, 0, 1]])
+    if matrix.shape != (4, 4):
+        raise InputError(f"{name} must be a 4x4 matrix, got shape {matrix.shape}")
+    if not np.isfinite(matrix).all():
+        raise InputError(f"{name} must be finite, got NaN or inf entries")
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise InputError(f"{name} must have last row [0 0 0 1], got {matrix[3].tolist()}")
+    rotation = matrix[:3, :3]
+    determinant = np.linalg.det(rotation)
+    if abs(determinant) < 1e-9:
+        raise InputError(f"{name} must be invertible, got a rotation part with determinant {determinant:.3g}")
+    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-3) or determinant < 0:
+        raise InputError(
+            f"{name} must be a rigid transform (orthonormal rotation, det +1), got det {determinant:.4f}; "
+            "give a camera-to-world pose in metres"
+        )
+    return matrix
+
+
+def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Back-project a depth image to an organized cloud in the camera frame.
+
+    depth : (rows, cols) float ndarray — metres along the optical axis; 0 or NaN = no measurement.
+    Returns (rows * cols, 3) float32 — metres, camera frame; NaN rows for missing pixels.
+
+    >>> K = Intrinsics(fx=2.0, fy=2.0, cx=0.5, cy=0.5, width=2, height=2)
+    >>> depth_to_points(np.array([[1.0, 0.0], [2.0, 2.0]]), K).round(2).tolist()
+    [[-0.25, -0.25, 1.0], [nan, nan, nan], [-0.5, 0.5, 2.0], [0.5, 0.5, 2.0]]
+    """
+    rows, cols = depth.shape
+    if intrinsics.width is not None and intrinsics.height is not None and (
+        intrinsics.width != cols or intrinsics.height != rows
+    ):
+        raise InputError(
+            f"intrinsics image size {intrinsics.width}x{intrinsics.height} does not match the depth image "
+            f"{cols}x{rows} (width x height); use the intrinsics of this sensor mode"
+        )
+    z = np.asarray(depth, dtype=np.float32)
+    z = np.where(np.isfinite(z) & (z > 0), z, np.nan).astype(np.float32)
+    u, v = np.meshgrid(np.arange(cols, dtype=np.float32), np.arange(rows, dtype=np.float32))
+    x = (u - np.float32(intrinsics.cx)) * z / np.float32(intrinsics.fx)
+    y = (v - np.float32(intrinsics.cy)) * z / np.float32(intrinsics.fy)
+    return np.stack([x, y, z], axis=-1).reshape(-1, 3)

@@ -1,0 +1,237 @@
+"""Point-cloud files in, PLY out.
+
+read_cloud: PLY (ascii/binary), PCD (organized kept), NPY/NPZ ((N, 3), (H, W, 3) organized, or a depth
+image with intrinsics), XYZ/CSV/TXT text, depth PNG (16-bit, with intrinsics) -> PointCloud in a z-up frame.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError, check_depth_image
+from binseg.io.atomic import atomic_write_bytes
+from binseg.io.camera import Intrinsics, check_transform, depth_to_points, read_extrinsics, read_intrinsics
+from binseg.types import PointCloud
+
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
+FRAMES = ("auto", "world", "camera")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".xyzn", ".pts", ".txt", ".csv", ".png")
+#: Rotation by 180 degrees about the camera x axis: camera (x right, y down, z forward) -> a z-up frame
+#: whose height is minus the distance along the optical axis.
+T_UP_FROM_CAM = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _unit_scale(units: str) -> float:
+    if units not in UNITS:
+        raise InputError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    return UNITS[units]
+
+
+def _read_with_open3d(path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    try:
+        import open3d as o3d
+    except ImportError as error:  # pragma: no cover - open3d is in the pinned requirements
+        raise InputError(f"reading {path.suffix} files needs open3d: pip install binseg[io] ({error})")
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
+    points = np.asarray(cloud.points, dtype=np.float32)
+    organized = None
+    if path.suffix.lower() == ".pcd":
+        organized = _pcd_organized_shape(path, len(points))
+    if len(points) == 0 and path.stat().st_size > 0 and not _declares_zero_points(path):
+        raise InputError(
+            f"could not read points from {path}: the file is truncated, corrupt or not a point cloud"
+        )
+    return points, organized
+
+
+def _header_text(path: Path, limit: int = 4096) -> str:
+    with open(path, "rb") as file:
+        return file.read(limit).decode("latin-1")
+
+
+def _declares_zero_points(path: Path) -> bool:
+    header = _header_text(path)
+    match = re.search(r"element vertex (\d+)", header) or re.search(r"\nPOINTS (\d+)", header)
+    return bool(match) and int(match.group(1)) == 0
+
+
+def _pcd_organized_shape(path: Path, num_points: int) -> tuple[int, int] | None:
+    header = _header_text(path)
+    width = re.search(r"\nWIDTH (\d+)", header)
+    height = re.search(r"\nHEIGHT (\d+)", header)
+    if width and height and int(height.group(1)) > 1:
+        rows, cols = int(height.group(1)), int(width.group(1))
+        if rows * cols == num_points:
+            return rows, cols
+    return None
+
+
+def _read_text(path: Path) -> np.ndarray:
+    with open(path, "r", errors="replace") as file:
+        sample = file.read(4096)
+    delimiter = "," if sample.count(",") > sample.count(";") and "," in sample else (";" if ";" in sample else None)
+    try:
+        first = sample.splitlines()[0] if sample else ""
+        has_header = bool(re.search(r"[A-DF-Za-df-z]", first))
+        table = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_header), ndmin=2, dtype=np.float64,
+                           comments="#")
+    except ValueError as error:
+        raise InputError(f"could not read {path} as an XYZ text table: {error}")
+    if table.size == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    if table.shape[1] < 3:
+        raise InputError(f"{path} must have at least 3 columns (x, y, z), got {table.shape[1]}")
+    return table[:, :3].astype(np.float32)
+
+
+def _read_array_file(path: Path) -> np.ndarray:
+    try:
+        if path.suffix.lower() == ".npy":
+            return np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as archive:
+            for key in ("points", "xyz", "cloud", "depth"):
+                if key in archive.files:
+                    return archive[key]
+            if len(archive.files) == 1:
+                return archive[archive.files[0]]
+            raise InputError(
+                f"{path} must hold an array named 'points' (or a single array), got {', '.join(archive.files)}"
+            )
+    except InputError:
+        raise
+    except (ValueError, OSError, EOFError) as error:
+        raise InputError(f"could not read {path}: the file is truncated or not a NumPy file ({error})")
+
+
+def _read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"could not read {path} as an image: the file is truncated or not a PNG")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise InputError(
+            f"depth image {path} must be a single-channel 16-bit PNG, got {image.dtype} with shape {image.shape}"
+        )
+    return image.astype(np.float32) * np.float32(depth_scale)
+
+
+def read_cloud(
+    path: str | os.PathLike,
+    *,
+    intrinsics: Intrinsics | str | os.PathLike | None = None,
+    extrinsics: np.ndarray | str | os.PathLike | None = None,
+    units: str = "m",
+    frame: str = "auto",
+    depth_scale: float = 0.001,
+) -> PointCloud:
+    """Read a point cloud or depth image and bring it into a z-up frame, metres.
+
+    intrinsics : pinhole intrinsics (or a JSON path); needed for depth images (2-D arrays, 16-bit PNG).
+    extrinsics : 4x4 camera-to-world transform T_world_from_cam (or a file path), translation in metres,
+        applied after the units conversion.
+    units : units of the file's coordinates (depth PNGs: of depth_scale * counts): m, cm, mm or inch.
+    frame : "world" (already z up), "camera" (a camera-frame cloud looking down: distance to the sensor
+        becomes height), or "auto" (camera for depth images without extrinsics, world otherwise).
+    depth_scale : metres per count in a 16-bit depth PNG (before units are applied use units="m").
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"input cloud not found: {path}")
+    if path.is_dir():
+        raise InputError(f"input {path} is a folder; give a point-cloud file ({', '.join(CLOUD_SUFFIXES)})")
+    if frame not in FRAMES:
+        raise InputError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+    scale = _unit_scale(units)
+    suffix = path.suffix.lower()
+    if suffix not in CLOUD_SUFFIXES:
+        raise InputError(
+            f"unknown point-cloud file type {path.suffix or '(none)'} for {path}; "
+            f"use one of {', '.join(CLOUD_SUFFIXES)}"
+        )
+    if path.stat().st_size == 0:
+        raise InputError(f"input cloud {path} is an empty file")
+    if isinstance(intrinsics, (str, os.PathLike)):
+        intrinsics = read_intrinsics(intrinsics)
+    is_depth_image = False
+    organized: tuple[int, int] | None = None
+    if suffix in (".ply", ".pcd"):
+        points, organized = _read_with_open3d(path)
+    elif suffix in (".npy", ".npz"):
+        array = _read_array_file(path)
+        if not np.issubdtype(array.dtype, np.number):
+            raise InputError(f"{path} must hold a numeric array, got dtype {array.dtype}")
+        if array.ndim == 3 and array.shape[2] == 3:
+            organized = array.shape[:2]
+            points = array.reshape(-1, 3)
+        elif array.ndim == 2 and array.shape[1] == 3 and intrinsics is None:
+            points = array
+        elif array.ndim == 2 or (array.ndim == 3 and array.shape[2] == 1):
+            if intrinsics is None:
+                raise InputError(
+                    f"{path} holds a {array.shape} array, which reads as a depth image; "
+                    "give --intrinsics K.json, or save points as an (N, 3) or (H, W, 3) array"
+                )
+            depth = check_depth_image(array, name=str(path))
+            points, organized, is_depth_image = depth_to_points(depth, intrinsics), depth.shape, True
+        else:
+            raise InputError(f"{path} must hold an (N, 3) or (H, W, 3) array or a depth image, got shape {array.shape}")
+    elif suffix == ".png":
+        if intrinsics is None:
+            raise InputError(f"depth image {path} needs pinhole intrinsics: give --intrinsics K.json")
+        depth = _read_depth_png(path, depth_scale)
+        points, organized, is_depth_image = depth_to_points(depth, intrinsics), depth.shape, True
+    else:
+        points = _read_text(path)
+
+    points = np.asarray(points, dtype=np.float32).reshape(-1, 3) * np.float32(scale)
+    if organized is not None:
+        # Organized sensor clouds mark missing returns with NaN or with all-zero points.
+        missing = ~np.isfinite(points).all(axis=1) | (points == 0).all(axis=1)
+        points[missing] = np.nan
+    if len(points) == 0:
+        raise InputError(f"input cloud {path} has no points")
+    valid = np.isfinite(points).all(axis=1)
+    if not valid.any():
+        raise InputError(f"input cloud {path} has no valid points: all {len(points)} are NaN, inf or zero")
+
+    if extrinsics is not None and not isinstance(extrinsics, np.ndarray):
+        extrinsics = read_extrinsics(extrinsics)
+    if extrinsics is not None:
+        transform = check_transform(extrinsics, "extrinsics")
+        if frame == "camera":
+            raise InputError("give either --extrinsics (camera-to-world) or --frame camera, not both")
+    elif frame == "camera" or (frame == "auto" and is_depth_image):
+        transform = T_UP_FROM_CAM
+    else:
+        transform = None
+    if transform is not None:
+        points = (points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
+    return PointCloud(points=points, organized_shape=organized)
+
+
+def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
+    """Binary little-endian PLY, written atomically.
+
+    Hand-written (a header and one tobytes) so that the segmentation path needs no Open3D import.
+    points : (N, 3) float32, metres. colors : (N, 3) uint8 or None.
+    """
+    points = np.ascontiguousarray(points, dtype="<f4").reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}",
+              "property float x", "property float y", "property float z"]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        header += ["property uchar red", "property uchar green", "property uchar blue"]
+    header.append("end_header")
+    record = np.empty(len(points), dtype=fields)
+    record["x"], record["y"], record["z"] = points[:, 0], points[:, 1], points[:, 2]
+    if colors is not None:
+        colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+        record["red"], record["green"], record["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
+    return atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + record.tobytes())

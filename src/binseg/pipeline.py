@@ -1,0 +1,113 @@
+"""The whole chain on arrays: cloud -> depth map (1) -> filled (2) -> frame (3) -> standardized (4) ->
+network mask -> labels on the points (5). Training and inference both call preprocess(), so they can
+never drift apart."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.config import PreprocessConfig
+from binseg.filling import fill_holes
+from binseg.framing import fit_frame, standardize
+from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
+from binseg.types import BACKGROUND, IGNORE, DepthMap, Framing, PointCloud
+
+
+@dataclass(frozen=True, eq=False)
+class Preprocessed:
+    """What the network sees, and everything needed to bring its answer back to the points.
+
+    depth_map : raw projection (holes NaN) with the point <-> cell correspondence.
+    filled : (rows, cols) float32 hole-free heights, metres.
+    framing : placement of the grid in the frame.
+    network_input : (s, s) float32 standardized frame; padding = 0.
+    is_grid : (s, s) bool, False on padding (ignored by the loss).
+    cell_labels : (rows, cols) uint8 labels of the cells (winner's label, filled by vote) when the cloud
+        had labels, else None. frame_labels : the same in the frame, IGNORE on padding.
+    """
+
+    depth_map: DepthMap
+    filled: np.ndarray
+    framing: Framing
+    network_input: np.ndarray
+    is_grid: np.ndarray
+    mean: float
+    std: float
+    cell_labels: np.ndarray | None = None
+    frame_labels: np.ndarray | None = None
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def num_empty_cells(self) -> int:
+        return int(self.depth_map.is_empty.sum())
+
+    def summary(self) -> dict:
+        grid = self.depth_map.grid
+        projected = int((self.depth_map.point_cell >= 0).sum())
+        return {
+            "grid": grid.to_json(),
+            "framing": self.framing.to_json(),
+            "standardization": {"mean_m": self.mean, "std_m": self.std, "padding": "excluded, set to 0"},
+            "num_points": int(len(self.depth_map.point_cell)),
+            "num_points_projected": projected,
+            "num_cells": grid.num_cells,
+            "num_empty_cells": self.num_empty_cells,
+            "num_filled_cells": self.num_empty_cells,
+            "empty_fraction": self.num_empty_cells / grid.num_cells,
+            "num_cells_cropped": grid.num_cells - int(self.is_grid.sum()),
+        }
+
+
+def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig()) -> Preprocessed:
+    """Run stages 1-4 on a cloud (with its labels, if any, carried to cells and frame)."""
+    if not isinstance(cloud, PointCloud):
+        raise TypeError(f"cloud must be a PointCloud, got {type(cloud).__name__}; wrap it with PointCloud(points)")
+    if cloud.num_points == 0:
+        raise InputError("cloud must have at least one point, got an empty cloud")
+    if not cloud.is_valid.any():
+        raise InputError(f"cloud must have at least one finite point, got {cloud.num_points} NaN/inf points")
+    timings = {}
+    start = time.perf_counter()
+    grid = fit_grid(cloud.points, pixel_size=config.pixel_size, frame_size=config.frame_size,
+                    rule=config.pixel_size_rule, roi=config.roi)
+    depth_map = cloud_to_depth(cloud.points, grid)
+    timings["project"] = (time.perf_counter() - start) * 1e3
+
+    start = time.perf_counter()
+    cell_labels = None if cloud.labels is None else labels_to_cells(cloud.labels, depth_map)
+    filled, cell_labels = fill_holes(depth_map.depth, kernel=config.fill_kernel, labels=cell_labels)
+    timings["fill"] = (time.perf_counter() - start) * 1e3
+
+    start = time.perf_counter()
+    framing = fit_frame(grid.shape, config.frame_size)
+    is_grid = framing.grid_in_frame()
+    network_input, mean, std = standardize(framing.to_frame(filled, fill_value=0), is_grid)
+    frame_labels = None if cell_labels is None else framing.to_frame(cell_labels, fill_value=IGNORE)
+    timings["frame"] = (time.perf_counter() - start) * 1e3
+    return Preprocessed(depth_map=depth_map, filled=filled, framing=framing, network_input=network_input,
+                        is_grid=is_grid, mean=mean, std=std, cell_labels=cell_labels,
+                        frame_labels=frame_labels, timings_ms=timings)
+
+
+def frame_mask_to_labels(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
+    """Stage 5: (s, s) bool/uint8 mask in the frame -> (N,) uint8 point labels in input order.
+
+    Cells cropped out of the frame and points that were never projected get BACKGROUND.
+    """
+    frame_mask = np.asarray(frame_mask)
+    size = prepared.framing.frame_size
+    if frame_mask.shape != (size, size):
+        raise InputError(f"mask shape {frame_mask.shape} does not match the frame {size}x{size}")
+    cell_mask = prepared.framing.from_frame(frame_mask.astype(np.uint8), fill_value=BACKGROUND)
+    return mask_to_labels(cell_mask, prepared.depth_map)
+
+
+def split_cloud(points: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(workpiece points, background points) of the finite points; labels (N,) uint8."""
+    finite = np.isfinite(points).all(axis=1)
+    is_workpiece = labels == 1
+    return points[finite & is_workpiece], points[finite & ~is_workpiece]

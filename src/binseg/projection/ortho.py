@@ -1,0 +1,77 @@
+"""Orthographic projection (stage 1) and its inverse (stage 5): the highest point wins a cell, and every
+point keeps its cell, so labels go from points to pixels and back exactly."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.types import BACKGROUND, IGNORE, DepthMap, Grid
+
+
+def cloud_to_depth(points: np.ndarray, grid: Grid) -> DepthMap:
+    """Project points onto the grid; each cell keeps the z of its highest point.
+
+    points : (N, 3) float32 ndarray — metres, z up; NaN rows and points outside the grid are not projected.
+    Returns a DepthMap with depth (rows, cols) float32 (NaN = empty), the winning point of every cell and
+    the cell of every point. Ties in z go to the point with the larger index.
+
+    >>> grid = Grid(origin_xy=(0.0, 0.0), pixel_size=1.0, shape=(1, 2))
+    >>> dm = cloud_to_depth(np.array([[0, 0, 1.0], [0.2, 0, 3.0], [5, 5, 9.0]], np.float32), grid)
+    >>> dm.depth.tolist(), dm.winner.tolist(), dm.point_cell.tolist()
+    ([[3.0, nan]], [[1, -1]], [0, 0, -1])
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"points must have shape (N, 3), got {points.shape}")
+    cell = grid.cells_of(points)
+    inside = np.flatnonzero(cell >= 0)
+    inside_cell = cell[inside]
+    z = points[inside, 2].astype(np.float32)
+    top = np.full(grid.num_cells, -np.inf, dtype=np.float32)
+    np.maximum.at(top, inside_cell, z)
+    # Only points that reach their cell's maximum compete for the winner slot (few: about one per cell).
+    is_top = z == top[inside_cell]
+    winner = np.full(grid.num_cells, -1, dtype=np.int64)
+    np.maximum.at(winner, inside_cell[is_top], inside[is_top])
+    depth = np.where(winner >= 0, top, np.nan).astype(np.float32)
+    return DepthMap(depth=depth.reshape(grid.shape), grid=grid, winner=winner.reshape(grid.shape),
+                    point_cell=cell)
+
+
+def mask_to_labels(mask: np.ndarray, depth_map: DepthMap, *, outside_label: int = BACKGROUND) -> np.ndarray:
+    """Every point takes the label of its cell (all points of a cell, not only the highest).
+
+    mask : (rows, cols) bool or uint8 ndarray on depth_map.grid (True / 1 = workpiece).
+    Returns (N,) uint8 in input order; points that were not projected (NaN, outside the grid) get
+    outside_label (BACKGROUND by default, as the paper's re-padding does).
+    """
+    mask = np.asarray(mask)
+    if mask.shape != depth_map.grid.shape:
+        raise InputError(f"mask shape {mask.shape} does not match grid shape {depth_map.grid.shape}")
+    return cells_to_labels(mask.astype(np.uint8).ravel(), depth_map.point_cell, outside_label=outside_label)
+
+
+def cells_to_labels(cell_labels: np.ndarray, point_cell: np.ndarray, *, outside_label: int = BACKGROUND) -> np.ndarray:
+    """(num_cells,) labels, (N,) flat cell per point (-1 = none) -> (N,) uint8 point labels."""
+    labels = np.full(len(point_cell), outside_label, dtype=np.uint8)
+    projected = point_cell >= 0
+    labels[projected] = cell_labels[point_cell[projected]]
+    return labels
+
+
+def labels_to_cells(point_labels: np.ndarray, depth_map: DepthMap, *, empty_label: int = IGNORE) -> np.ndarray:
+    """A cell takes the label of its winning (highest) point; empty cells get empty_label.
+
+    point_labels : (N,) uint8 ndarray in input order. Returns (rows, cols) uint8.
+    """
+    point_labels = np.asarray(point_labels)
+    if point_labels.shape != depth_map.point_cell.shape:
+        raise InputError(
+            f"point labels must have shape {depth_map.point_cell.shape}, got {point_labels.shape}"
+        )
+    winner = depth_map.winner
+    cells = np.full(winner.shape, empty_label, dtype=np.uint8)
+    has_point = winner >= 0
+    cells[has_point] = point_labels[winner[has_point]]
+    return cells
