@@ -1,0 +1,48 @@
+"""`binseg <subcommand>`: thin handlers. Each area registers its own subcommands from a `command` module
+(register(subparsers) -> None, handlers set with set_defaults(handler=...)), so heavy imports happen only
+when that subcommand runs. Bad input (InputError, missing files) exits with code 2 and one clear line."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from binseg import __version__
+from binseg._checks import InputError
+
+#: Modules with a register(subparsers) function, in the order the help lists them.
+COMMAND_MODULES = (
+    "binseg.commands",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="binseg", description="Workpiece segmentation of bin-picking point clouds.")
+    parser.add_argument("--version", action="version", version=f"binseg {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
+    try:
+        return int(args.handler(args) or 0)
+    except (InputError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError) as error:
+        message = str(error) if not isinstance(error, OSError) or not error.filename else (
+            f"{error.strerror or error}: {error.filename}" if error.strerror else str(error))
+        print(f"binseg {args.command}: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"binseg {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
