@@ -107,7 +107,7 @@ class Grid:
 
         >>> grid = Grid(origin_xy=(0.0, 0.0), pixel_size=0.5, shape=(2, 3))
         >>> grid.cells_of(np.array([[0.0, 0.0], [1.1, 0.4], [0.0, 0.6], [5.0, 0.0]])).tolist()
-        [0, 2, 4, -1]
+        [0, 5, 3, -1]
         """
         xy = np.asarray(xy)
         # float64 so that a 0.5 mm grid 2 m from the origin still rounds exactly.

@@ -27,7 +27,7 @@ def fill_holes(depth: np.ndarray, *, kernel: int = 5, labels: np.ndarray | None 
     one normalized box filter over the bounding box of the remaining holes.
 
     >>> d = np.array([[1, 1, 1], [1, np.nan, 3], [3, 3, 3]], np.float32)
-    >>> fill_holes(d, kernel=3)[0][1, 1]
+    >>> float(fill_holes(d, kernel=3)[0][1, 1])
     2.0
     """
     kernel = check_kernel(kernel)

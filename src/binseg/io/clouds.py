@@ -37,6 +37,8 @@ def _read_with_open3d(path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
     except ImportError as error:  # pragma: no cover - open3d is in the pinned requirements
         raise InputError(f"reading {path.suffix} files needs open3d: pip install binseg[io] ({error})")
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    if path.suffix.lower() == ".ply":
+        _check_ply_complete(path)
     cloud = o3d.io.read_point_cloud(str(path), remove_nan_points=False, remove_infinite_points=False)
     points = np.asarray(cloud.points, dtype=np.float32)
     organized = None
@@ -47,6 +49,47 @@ def _read_with_open3d(path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
             f"could not read points from {path}: the file is truncated, corrupt or not a point cloud"
         )
     return points, organized
+
+
+_PLY_SIZES = {"char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
+              "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+
+
+def _check_ply_complete(path: Path) -> None:
+    """Open3D's reader returns garbage points for a truncated PLY, so compare the declared size first."""
+    with open(path, "rb") as file:
+        head = file.read(65536)
+    end = head.find(b"end_header")
+    if not head.startswith(b"ply") or end < 0:
+        raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header")
+    body_start = head.index(b"\n", end) + 1
+    header = head[:end].decode("latin-1").splitlines()
+    fmt = next((line.split()[1] for line in header if line.startswith("format")), "ascii")
+    elements: list[list] = []
+    for line in header:
+        fields = line.split()
+        if fields[:1] == ["element"]:
+            elements.append([fields[1], int(fields[2]), 0])
+        elif fields[:1] == ["property"] and elements:
+            elements[-1][2] = None if fields[1] == "list" or elements[-1][2] is None else \
+                elements[-1][2] + _PLY_SIZES.get(fields[1], 0)
+    size = path.stat().st_size - body_start
+    if fmt == "ascii":
+        with open(path, "rb") as file:
+            file.seek(body_start)
+            lines = sum(1 for line in file if line.strip())
+        needed = sum(count for _, count, _ in elements)
+        vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
+        if lines < min(needed, vertices) or (lines < needed and elements[-1][0] == "vertex"):
+            raise InputError(f"{path} is truncated: it declares {needed} rows but holds {lines}")
+        return
+    expected = 0
+    for name, count, row_size in elements:
+        if row_size is None:
+            return  # list properties (faces): sizes vary, leave it to the reader
+        expected += count * row_size
+    if size < expected:
+        raise InputError(f"{path} is truncated: its header needs {expected} bytes of data but it holds {size}")
 
 
 def _header_text(path: Path, limit: int = 4096) -> str:

@@ -1,0 +1,171 @@
+"""binseg.io: every supported cloud format, depth images with intrinsics, units, frames, and bad files."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from binseg._checks import InputError
+from binseg.io.camera import Intrinsics, depth_to_points, read_extrinsics, read_intrinsics
+from binseg.io.clouds import read_cloud, write_ply
+
+POINTS = np.array([[0.0, 0.1, 0.2], [1.0, 1.1, 1.2], [-0.5, 0.25, 0.75]], np.float32)
+
+
+def test_ply_binary_written_by_us_and_ascii_written_by_open3d(tmp_path):
+    o3d = pytest.importorskip("open3d")
+    write_ply(tmp_path / "ours.ply", POINTS, colors=np.full((3, 3), 7, np.uint8))
+    assert np.allclose(read_cloud(tmp_path / "ours.ply").points, POINTS)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(POINTS.astype(np.float64)))
+    o3d.io.write_point_cloud(str(tmp_path / "ascii.ply"), cloud, write_ascii=True)
+    assert b"format ascii" in (tmp_path / "ascii.ply").read_bytes()[:100]
+    assert np.allclose(read_cloud(tmp_path / "ascii.ply").points, POINTS)
+
+
+def test_organized_pcd_with_nan_keeps_its_shape(tmp_path):
+    text = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+            "WIDTH 2\nHEIGHT 2\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 4\nDATA ascii\n"
+            "0 0 1\nnan nan nan\n1 0 1\n0 1 2\n")
+    (tmp_path / "org.pcd").write_text(text)
+    cloud = read_cloud(tmp_path / "org.pcd")
+    assert cloud.organized_shape == (2, 2)
+    assert cloud.is_valid.tolist() == [True, False, True, True]
+    assert np.allclose(cloud.points[3], [0, 1, 2])
+
+
+def test_npy_npz_and_organized_zero_points(tmp_path):
+    np.save(tmp_path / "flat.npy", POINTS)
+    assert np.allclose(read_cloud(tmp_path / "flat.npy").points, POINTS)
+    np.savez(tmp_path / "named.npz", points=POINTS, other=np.zeros(2))
+    assert np.allclose(read_cloud(tmp_path / "named.npz").points, POINTS)
+    organized = np.zeros((2, 3, 3), np.float32)
+    organized[0, 0] = [0.1, 0.2, 0.3]
+    organized[1, 2] = [np.nan, 0, 0]
+    organized[1, 1] = [0.4, 0.5, 0.6]
+    np.save(tmp_path / "organized.npy", organized)
+    cloud = read_cloud(tmp_path / "organized.npy")
+    assert cloud.organized_shape == (2, 3)
+    assert cloud.is_valid.tolist() == [True, False, False, False, True, False]
+
+
+def test_text_tables(tmp_path):
+    (tmp_path / "a.xyz").write_text("0 0.1 0.2\n1 1.1 1.2\n-0.5 0.25 0.75\n")
+    (tmp_path / "b.csv").write_text("x,y,z,intensity\n0,0.1,0.2,9\n1,1.1,1.2,9\n-0.5,0.25,0.75,9\n")
+    for name in ("a.xyz", "b.csv"):
+        assert np.allclose(read_cloud(tmp_path / name).points, POINTS)
+
+
+def test_units_convert_on_load(tmp_path):
+    np.save(tmp_path / "mm.npy", POINTS * 1000)
+    assert np.allclose(read_cloud(tmp_path / "mm.npy", units="mm").points, POINTS, atol=1e-6)
+    np.save(tmp_path / "in.npy", np.array([[1.0, 2.0, 3.0]], np.float32))
+    assert np.allclose(read_cloud(tmp_path / "in.npy", units="inch").points, [[0.0254, 0.0508, 0.0762]])
+    with pytest.raises(InputError, match="units must be one of"):
+        read_cloud(tmp_path / "in.npy", units="furlong")
+
+
+def test_depth_image_back_projection_by_hand():
+    K = Intrinsics(fx=100.0, fy=200.0, cx=1.0, cy=0.5, width=3, height=2)
+    points = depth_to_points(np.array([[2.0, 0.0, 1.0], [1.0, 1.0, np.nan]]), K)
+    # pixel (u=0, v=0), z=2: x = (0-1)*2/100 = -0.02, y = (0-0.5)*2/200 = -0.005
+    assert np.allclose(points[0], [-0.02, -0.005, 2.0])
+    assert np.allclose(points[2], [0.01, -0.0025, 1.0])
+    assert np.isnan(points[1]).all() and np.isnan(points[5]).all()
+
+
+def test_depth_npy_and_png_in_camera_frame(tmp_path):
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0, "width": 4, "height": 2}))
+    depth = np.full((2, 4), 1.5, np.float32)
+    depth[0, 0] = 0
+    np.save(tmp_path / "depth.npy", depth)
+    cloud = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json")
+    assert cloud.organized_shape == (2, 4)
+    # No extrinsics: camera frame turned z up, height = -distance.
+    assert np.allclose(cloud.points[cloud.is_valid][:, 2], -1.5)
+    assert not cloud.is_valid[0]
+    cv2.imwrite(str(tmp_path / "depth.png"), (depth * 1000).astype(np.uint16))
+    from_png = read_cloud(tmp_path / "depth.png", intrinsics=tmp_path / "K.json", depth_scale=0.001)
+    assert np.allclose(from_png.points, cloud.points, equal_nan=True)
+
+
+def test_intrinsics_must_match_image(tmp_path):
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1, "cy": 1, "width": 640, "height": 480}))
+    np.save(tmp_path / "depth.npy", np.ones((2, 4), np.float32))
+    with pytest.raises(InputError, match="intrinsics image size 640x480 does not match the depth image 4x2"):
+        read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json")
+    with pytest.raises(InputError, match="reads as a depth image; give --intrinsics"):
+        read_cloud(tmp_path / "depth.npy")
+    (tmp_path / "bad.json").write_text(json.dumps({"fx": 100}))
+    with pytest.raises(InputError, match="missing fy, cx, cy"):
+        read_intrinsics(tmp_path / "bad.json")
+
+
+def test_extrinsics_formats(tmp_path):
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    (tmp_path / "T.json").write_text(json.dumps({"T_world_from_cam": T.tolist()}))
+    np.save(tmp_path / "T.npy", T)
+    np.savetxt(tmp_path / "T.txt", T)
+    (tmp_path / "cam.tf").write_text("cam\nworld\n0.1 0.2 0.3\n0 -1 0\n1 0 0\n0 0 1\n")
+    for name in ("T.json", "T.npy", "T.txt", "cam.tf"):
+        assert np.allclose(read_extrinsics(tmp_path / name), T), name
+    np.save(tmp_path / "p.npy", POINTS)
+    moved = read_cloud(tmp_path / "p.npy", extrinsics=tmp_path / "T.json").points
+    assert np.allclose(moved, POINTS @ T[:3, :3].T + T[:3, 3], atol=1e-6)
+
+
+def test_extrinsics_must_be_rigid_and_invertible(tmp_path):
+    singular = np.eye(4)
+    singular[2, 2] = 0
+    np.save(tmp_path / "singular.npy", singular)
+    with pytest.raises(InputError, match="must be invertible"):
+        read_extrinsics(tmp_path / "singular.npy")
+    np.save(tmp_path / "scaled.npy", np.diag([2.0, 2.0, 2.0, 1.0]))
+    with pytest.raises(InputError, match="rigid transform"):
+        read_extrinsics(tmp_path / "scaled.npy")
+    np.save(tmp_path / "shape.npy", np.eye(3))
+    with pytest.raises(InputError, match="4x4 matrix, got shape"):
+        read_extrinsics(tmp_path / "shape.npy")
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", "is an empty file"),
+    (b"ply\nformat binary_little_endian 1.0\nelement vertex 1000\nproperty float x\nproperty float y\n"
+     b"property float z\nend_header\n" + b"\x00" * 100, "is truncated: its header needs 12000 bytes"),
+    (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+     b"end_header\n0 0 0\n", "is truncated: it declares 3 rows but holds 1"),
+    (b"solid cube\nfacet normal 0 0 1\n", "is not a PLY file"),
+])
+def test_truncated_or_empty_ply(tmp_path, content, message):
+    (tmp_path / "bad.ply").write_bytes(content)
+    with pytest.raises(InputError, match=message):
+        read_cloud(tmp_path / "bad.ply")
+
+
+def test_bad_files(tmp_path):
+    (tmp_path / "cloud.obj").write_text("v 0 0 0\n")
+    with pytest.raises(InputError, match="unknown point-cloud file type .obj"):
+        read_cloud(tmp_path / "cloud.obj")
+    with pytest.raises(FileNotFoundError, match="input cloud not found"):
+        read_cloud(tmp_path / "missing.ply")
+    np.save(tmp_path / "full.npy", POINTS)
+    (tmp_path / "cut.npy").write_bytes((tmp_path / "full.npy").read_bytes()[:-10])
+    with pytest.raises(InputError, match="truncated or not a NumPy file"):
+        read_cloud(tmp_path / "cut.npy")
+    np.save(tmp_path / "nan.npy", np.full((5, 3), np.nan, np.float32))
+    with pytest.raises(InputError, match="no valid points: all 5 are NaN"):
+        read_cloud(tmp_path / "nan.npy")
+    np.save(tmp_path / "empty.npy", np.zeros((0, 3), np.float32))
+    with pytest.raises(InputError, match="has no points"):
+        read_cloud(tmp_path / "empty.npy")
+    np.save(tmp_path / "wrong.npy", np.zeros((4, 5), np.float32))
+    with pytest.raises(InputError, match="depth image"):
+        read_cloud(tmp_path / "wrong.npy")
+    np.save(tmp_path / "wrong4d.npy", np.zeros((2, 2, 2, 2), np.float32))
+    with pytest.raises(InputError, match=r"must hold an \(N, 3\) or \(H, W, 3\) array"):
+        read_cloud(tmp_path / "wrong4d.npy")
+    (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
+    with pytest.raises(InputError, match="at least 3 columns"):
+        read_cloud(tmp_path / "bad.csv")
