@@ -39,33 +39,32 @@ def fill_holes(depth: np.ndarray, *, kernel: int = 5, labels: np.ndarray | None 
     hole = ~np.isfinite(depth)
     if hole.all():
         raise InputError("depth map has no valid cell to fill from; the cloud projected to nothing")
-    filled = np.where(hole, 0, depth).astype(np.float32)
+    filled = np.where(hole, np.float32(0), depth).astype(np.float32, copy=False)
     valid = (~hole).astype(np.float32)
     if labels is not None:
         labels = np.asarray(labels, dtype=np.uint8).copy()
-        is_workpiece = (valid > 0) & (labels == WORKPIECE)
-        votes_workpiece = is_workpiece.astype(np.float32)
-        votes_any = ((valid > 0) & (labels != IGNORE)).astype(np.float32)
+        votes_workpiece = (~hole & (labels == WORKPIECE)).astype(np.float32)
+        votes_any = (~hole & (labels != IGNORE)).astype(np.float32)
     radius = kernel // 2
     for _ in range(max_iterations):
-        rows, cols = np.nonzero(hole)
-        if len(rows) == 0:
+        hole_rows = np.flatnonzero(hole.any(axis=1))
+        if len(hole_rows) == 0:
             break
-        window = (slice(max(rows.min() - radius, 0), rows.max() + radius + 1),
-                  slice(max(cols.min() - radius, 0), cols.max() + radius + 1))
+        hole_cols = np.flatnonzero(hole.any(axis=0))
+        # Only the bounding box of the remaining holes (plus the kernel radius) can change.
+        window = (slice(max(hole_rows[0] - radius, 0), hole_rows[-1] + radius + 1),
+                  slice(max(hole_cols[0] - radius, 0), hole_cols[-1] + radius + 1))
         count = _box_sum(valid[window], kernel)
-        total = _box_sum(filled[window], kernel)
         is_new = hole[window] & (count > 0)
-        window_filled = filled[window]
-        window_filled[is_new] = total[is_new] / count[is_new]
+        np.divide(_box_sum(filled[window], kernel), count, out=filled[window], where=is_new)
         if labels is not None:
-            workpiece_votes = _box_sum(votes_workpiece[window], kernel)[is_new]
-            any_votes = _box_sum(votes_any[window], kernel)[is_new]
-            new_labels = np.where(2 * workpiece_votes > any_votes, WORKPIECE, BACKGROUND).astype(np.uint8)
-            new_labels[any_votes == 0] = IGNORE
-            labels[window][is_new] = new_labels
-            votes_workpiece[window][is_new] = new_labels == WORKPIECE
-            votes_any[window][is_new] = new_labels != IGNORE
-        valid[window][is_new] = 1
-        hole[window][is_new] = False
+            workpiece_votes = _box_sum(votes_workpiece[window], kernel)
+            any_votes = _box_sum(votes_any[window], kernel)
+            voted = np.where(any_votes == 0, IGNORE,
+                             np.where(2 * workpiece_votes > any_votes, WORKPIECE, BACKGROUND)).astype(np.uint8)
+            np.copyto(labels[window], voted, where=is_new)
+            votes_workpiece[window] += is_new & (voted == WORKPIECE)
+            votes_any[window] += is_new & (voted != IGNORE)
+        valid[window] += is_new
+        hole[window] &= ~is_new
     return filled, labels

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from binseg._checks import InputError, check_frame_size
-from binseg.types import Grid
+from binseg.types import Grid, finite_rows
 
 #: Candidate pixel sizes for the "auto" rule, metres (0.5 mm ... 10 mm).
 PIXEL_SIZE_CHOICES = (0.0005, 0.001, 0.0015, 0.002, 0.0025, 0.003, 0.004, 0.005, 0.006, 0.008, 0.010)
@@ -67,11 +67,12 @@ def fit_grid(points: np.ndarray, *, pixel_size: float = 0.001, frame_size: int =
     ((3, 5), (0.0, 0.0))
     """
     if roi is None:
-        finite = points[np.isfinite(points).all(axis=1)]
-        if len(finite) == 0:
+        is_finite = finite_rows(points)
+        if not is_finite.any():
             raise InputError("points must contain at least one finite point, got none")
-        x_min, y_min = finite[:, 0].min(), finite[:, 1].min()
-        x_max, y_max = finite[:, 0].max(), finite[:, 1].max()
+        finite = points if is_finite.all() else points[is_finite]
+        x_min, x_max = float(finite[:, 0].min()), float(finite[:, 0].max())
+        y_min, y_max = float(finite[:, 1].min()), float(finite[:, 1].max())
     else:
         x_min, x_max, y_min, y_max = (float(v) for v in roi)
         if not (x_max > x_min and y_max > y_min):

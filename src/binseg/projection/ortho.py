@@ -25,9 +25,12 @@ def cloud_to_depth(points: np.ndarray, grid: Grid) -> DepthMap:
     if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"points must have shape (N, 3), got {points.shape}")
     cell = grid.cells_of(points)
-    inside = np.flatnonzero(cell >= 0)
-    inside_cell = cell[inside]
-    z = points[inside, 2].astype(np.float32)
+    if cell.min(initial=0) >= 0:  # the usual case, a grid fitted to the cloud: skip the gathers
+        inside, inside_cell, z = np.arange(len(cell)), cell, points[:, 2].astype(np.float32, copy=False)
+    else:
+        inside = np.flatnonzero(cell >= 0)
+        inside_cell = cell[inside]
+        z = points[inside, 2].astype(np.float32)
     top = np.full(grid.num_cells, -np.inf, dtype=np.float32)
     np.maximum.at(top, inside_cell, z)
     # Only points that reach their cell's maximum compete for the winner slot (few: about one per cell).
