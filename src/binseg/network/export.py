@@ -1,0 +1,87 @@
+"""ONNX export of a loaded checkpoint, and an onnxruntime runner with the same outputs as predict_logits:
+(B, 1, s, s) float32 standardized frames -> (B, 2, s, s) float32 logits. The preprocessing config travels in
+the ONNX metadata (key "binseg"), so a runtime without torch still knows how to build the input."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError, check_frame_size
+from binseg.io.atomic import atomic_write_bytes
+
+INPUT_NAME = "frames"
+OUTPUT_NAME = "logits"
+#: ONNX opset: 17 is supported by every onnxruntime released since 2022.
+OPSET = 17
+
+
+def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
+    """Write loaded.model as ONNX with a dynamic batch axis; frame_size defaults to the checkpoint's.
+
+    loaded : a LoadedModel (see binseg.network.checkpoint.load_checkpoint).
+    """
+    import torch
+
+    if getattr(loaded.model, "is_patchwise", False):
+        raise InputError(f"arch {loaded.arch!r} classifies patches in a Python loop and cannot be exported; "
+                         "export a fully convolutional model (unet or fcn8s)")
+    frame_size = check_frame_size(frame_size or loaded.preprocess.frame_size)
+    model = loaded.model.eval()
+    example = torch.zeros((1, 1, frame_size, frame_size), dtype=torch.float32)
+    with tempfile.TemporaryDirectory() as folder:
+        temp = os.path.join(folder, "model.onnx")
+        # dynamo=False: the TorchScript exporter needs no onnxscript, which is not in this environment.
+        torch.onnx.export(model, (example,), temp, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+                          opset_version=OPSET, dynamo=False)
+        import onnx
+
+        proto = onnx.load(temp)
+    entry = proto.metadata_props.add()
+    entry.key = "binseg"
+    entry.value = json.dumps({"arch": loaded.arch, "hyper": loaded.hyper, "frame_size": frame_size,
+                              "preprocess": loaded.preprocess.to_json(), "class_names": list(loaded.class_names)})
+    return atomic_write_bytes(path, proto.SerializeToString())
+
+
+class OnnxModel:
+    """onnxruntime inference on an exported model: .predict_logits(batch) like binseg.network.predict."""
+
+    def __init__(self, path: Path, *, num_threads: int | None = None):
+        import onnxruntime
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"ONNX model not found: {path}")
+        options = onnxruntime.SessionOptions()
+        if num_threads:
+            options.intra_op_num_threads = num_threads
+        try:
+            self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as error:  # onnxruntime raises its own Fail/InvalidProtobuf types
+            raise InputError(f"{path} is not a readable ONNX model ({str(error).splitlines()[0][:200]})") from None
+        record = self.session.get_modelmeta().custom_metadata_map.get("binseg")
+        self.info = json.loads(record) if record else {}
+
+    @property
+    def preprocess(self):
+        from binseg.config import PreprocessConfig
+
+        record = dict(self.info["preprocess"])
+        record["roi"] = tuple(record["roi"]) if record.get("roi") is not None else None
+        return PreprocessConfig.from_json(record)
+
+    def predict_logits(self, batch) -> np.ndarray:
+        """(B, 1, s, s) or (s, s) float32 -> (B, 2, s, s) or (2, s, s) float32 logits."""
+        array = np.asarray(batch, dtype=np.float32)
+        single = array.ndim == 2
+        array = array[None, None] if single else array
+        if array.ndim != 4 or array.shape[1] != 1:
+            raise InputError(f"network input must have shape (B, 1, s, s) or (s, s), got {array.shape}")
+        (logits,) = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(array)})
+        return logits[0] if single else logits

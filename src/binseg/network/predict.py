@@ -1,0 +1,66 @@
+"""Stage 3 inference: standardized frames -> logits -> workpiece mask. Works for every registered model
+(the patch-wise baseline is swept over every pixel)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from binseg._checks import InputError
+from binseg.types import WORKPIECE
+
+
+def _as_batch(batch) -> tuple[torch.Tensor, bool]:
+    """(B, 1, s, s) or (s, s) numpy/tensor -> ((B, 1, s, s) float32 tensor, was_single_frame)."""
+    tensor = torch.as_tensor(np.asarray(batch, dtype=np.float32) if not torch.is_tensor(batch) else batch)
+    single = tensor.ndim == 2
+    if single:
+        tensor = tensor[None, None]
+    if tensor.ndim != 4 or tensor.shape[1] != 1:
+        raise InputError(f"network input must have shape (B, 1, s, s) or (s, s), got {tuple(tensor.shape)}")
+    return tensor.float(), single
+
+
+def run_model(model: nn.Module, batch: torch.Tensor) -> torch.Tensor:
+    """(B, 1, s, s) tensor -> (B, 2, s, s) logits tensor, with the model's own gradient mode."""
+    if getattr(model, "is_patchwise", False):
+        return model.sweep_logits(batch)
+    return model(batch)
+
+
+def predict_logits(model: nn.Module, batch) -> np.ndarray:
+    """Class logits of each frame pixel.
+
+    model : a registered network (put in eval mode here).
+    batch : (B, 1, s, s) float32 standardized frames (numpy or tensor), or one (s, s) frame.
+    Returns (B, 2, s, s) float32 numpy logits (background, workpiece), or (2, s, s) for one frame.
+    """
+    tensor, single = _as_batch(batch)
+    model.eval()
+    device = next(model.parameters()).device
+    try:
+        with torch.inference_mode():
+            logits = run_model(model, tensor.to(device)).float().cpu().numpy()
+    except (RuntimeError, MemoryError) as error:
+        if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
+            raise
+        size = tuple(tensor.shape[-2:])
+        raise InputError(f"the network ran out of memory on a {size[0]}x{size[1]} frame (batch {len(tensor)}); "
+                         "lower --frame-size (with a larger --pixel-size) or the batch size") from None
+    return logits[0] if single else logits
+
+
+def logits_to_mask(logits: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
+    """(..., 2, s, s) logits -> (..., s, s) bool: workpiece probability (softmax) >= threshold."""
+    logits = np.asarray(logits, dtype=np.float32)
+    # softmax over two classes == sigmoid of the logit difference
+    difference = logits[..., WORKPIECE, :, :] - logits[..., 1 - WORKPIECE, :, :]
+    if threshold == 0.5:
+        return difference >= 0
+    return 1.0 / (1.0 + np.exp(-difference)) >= threshold
+
+
+def predict_mask(model: nn.Module, batch, *, threshold: float = 0.5) -> np.ndarray:
+    """(B, 1, s, s) or (s, s) standardized frames -> (B, s, s) or (s, s) bool workpiece mask."""
+    return logits_to_mask(predict_logits(model, batch), threshold=threshold)
