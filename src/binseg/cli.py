@@ -15,6 +15,7 @@ from binseg._checks import InputError
 #: Modules with a register(subparsers) function, in the order the help lists them.
 COMMAND_MODULES = (
     "binseg.commands",
+    "binseg.autolabel.command",
 )
 
 
