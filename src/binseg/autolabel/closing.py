@@ -1,0 +1,90 @@
+"""Section III-C of the paper: point labels -> labelled depth map -> morphological closing -> point labels.
+
+The depth map comes from the core stages (fit_grid, cloud_to_depth, labels_to_cells, fill_holes), so the
+labels line up cell for cell with what training later projects from the same cloud.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.filling import fill_holes
+from binseg.projection import cells_to_labels, cloud_to_depth, fit_grid, labels_to_cells
+from binseg.types import IGNORE, WORKPIECE, DepthMap
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledMap:
+    """A labelled depth map before and after closing, with the closed labels back on the points.
+
+    depth_map : raw projection (NaN holes) with the point <-> cell correspondence.
+    filled : (rows, cols) float32 — hole-free heights, metres.
+    raw_cells : (rows, cols) uint8 — label of each cell's highest point, holes filled by label vote.
+    cells : (rows, cols) uint8 — raw_cells after closing of the workpiece region.
+    point_labels : (N,) uint8 — every point takes its cell's closed label; points never projected
+        (NaN rows) keep their input label.
+    """
+
+    depth_map: DepthMap
+    filled: np.ndarray
+    raw_cells: np.ndarray
+    cells: np.ndarray
+    point_labels: np.ndarray
+
+
+def close_labels(cell_labels: np.ndarray, *, kernel: int) -> np.ndarray:
+    """Morphological closing (dilation, then erosion) of the WORKPIECE cells with a kernel x kernel square.
+
+    cell_labels : (rows, cols) uint8 BACKGROUND / WORKPIECE / IGNORE. kernel : odd >= 1 (1 = no change).
+    Closing only adds workpiece: background gaps narrower than the kernel inside or between workpiece
+    regions (points the difference rule missed) become workpiece; IGNORE cells stay IGNORE.
+    Returns a new (rows, cols) uint8 array.
+
+    >>> labels = np.zeros((5, 7), np.uint8); labels[:, :3] = 1; labels[2, 1] = 0
+    >>> close_labels(labels, kernel=3)[2].tolist()
+    [1, 1, 1, 0, 0, 0, 0]
+    """
+    cell_labels = np.asarray(cell_labels)
+    if cell_labels.ndim != 2:
+        raise InputError(f"cell labels must be a (rows, cols) array, got shape {cell_labels.shape}")
+    if isinstance(kernel, bool) or int(kernel) != kernel or kernel < 1 or kernel % 2 == 0:
+        raise InputError(f"closing kernel must be an odd integer >= 1, got {kernel!r}")
+    if kernel == 1:
+        return cell_labels.astype(np.uint8, copy=True)
+    is_workpiece = (cell_labels == WORKPIECE).astype(np.uint8)
+    # OpenCV's default border for dilation and erosion never adds or removes anything at the image
+    # edge, so a part touching the border is not eaten away.
+    closed = cv2.morphologyEx(is_workpiece, cv2.MORPH_CLOSE, np.ones((int(kernel), int(kernel)), np.uint8))
+    out = cell_labels.astype(np.uint8, copy=True)
+    out[(closed > 0) & (cell_labels != IGNORE)] = WORKPIECE
+    return out
+
+
+def label_depth_map(points: np.ndarray, point_labels: np.ndarray, *, pixel_size: float, pixel_size_rule: str,
+                    frame_size: int, fill_kernel: int, closing_kernel: int,
+                    roi: tuple[float, float, float, float] | None = None) -> LabelledMap:
+    """Project labelled points, fill holes, close the labels and map them back to the points.
+
+    points : (N, 3) float32 ndarray — metres, z up; NaN rows allowed.
+    point_labels : (N,) uint8 — e.g. from label_by_difference.
+    pixel_size, pixel_size_rule, frame_size, roi : the grid, as in preprocessing (fit_grid).
+    fill_kernel : k of blur-k; closing_kernel : side of the closing square (odd, 1 = none).
+    """
+    points = np.asarray(points)
+    point_labels = np.asarray(point_labels)
+    if point_labels.shape != (len(points),):
+        raise InputError(f"point labels must have shape ({len(points)},), got {point_labels.shape}")
+    grid = fit_grid(points, pixel_size=pixel_size, frame_size=frame_size, rule=pixel_size_rule, roi=roi)
+    depth_map = cloud_to_depth(points, grid)
+    raw_cells = labels_to_cells(point_labels, depth_map)
+    filled, raw_cells = fill_holes(depth_map.depth, kernel=fill_kernel, labels=raw_cells)
+    cells = close_labels(raw_cells, kernel=closing_kernel)
+    closed_points = cells_to_labels(cells.ravel(), depth_map.point_cell, outside_label=IGNORE)
+    not_projected = depth_map.point_cell < 0
+    closed_points[not_projected] = point_labels[not_projected]
+    return LabelledMap(depth_map=depth_map, filled=filled, raw_cells=raw_cells, cells=cells,
+                       point_labels=closed_points)

@@ -1,0 +1,36 @@
+"""The defaults of auto-labelling, in one place (chosen by benchmarks/autolabel.py; see docs/LABELLING.md)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from binseg._checks import InputError
+
+
+@dataclass(frozen=True)
+class AutolabelConfig:
+    """Settings of `binseg autolabel`.
+
+    cell_size : s_gc, edge of the XY grid cells of equation 2, metres.
+    d_max : largest 3-D distance from a filled point to an empty-bin point of its cell for it to be
+        background, metres.
+    check_neighbours : also look for empty-bin points in the 8 neighbouring cells.
+    closing_kernel : side of the square of the morphological closing of the labelled depth map, cells
+        (odd; 1 = no closing).
+    bin_id : name of the bin position the empty scans show (folder under empty_bins/).
+    """
+
+    cell_size: float = 0.002
+    d_max: float = 0.002
+    check_neighbours: bool = True
+    closing_kernel: int = 3
+    bin_id: str = "bin0"
+
+    def __post_init__(self) -> None:
+        import re
+
+        if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", self.bin_id) or self.bin_id in (".", ".."):
+            raise InputError(f"bin id must be 1-64 letters, digits, '_', '-' or '.', got {self.bin_id!r}")
+
+    def to_json(self) -> dict:
+        return asdict(self)

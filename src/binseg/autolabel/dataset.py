@@ -1,0 +1,171 @@
+"""Auto-labelling of whole scans and the labelled dataset it writes (the project layout of
+binseg.io.layout, label_source "auto"), so `binseg train` reads it unchanged, alone or mixed.
+
+EmptyReference + filled scans (points (H, W, 3) or (N, 3), metres, world frame) -> dataset folder.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.autolabel.closing import LabelledMap, label_depth_map
+from binseg.autolabel.config import AutolabelConfig
+from binseg.autolabel.difference import (EmptyReference, check_alignment, label_by_difference,
+                                         unreferenced_fraction)
+from binseg.autolabel.files import LabelMapRecord, empty_bin_cloud_path, label_map_path, write_label_map
+from binseg.config import PreprocessConfig
+from binseg.io.atomic import atomic_write_npz
+from binseg.io.layout import Scan, scan_dir, write_dataset_info, write_scan
+from binseg.types import IGNORE
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class InputScan:
+    """A filled (or empty) scan as read from a file or a dataset.
+
+    name : where it came from (file path, or dataset/scans/NNNNNN), for messages and scan.json.
+    points : (H, W, 3) organized or (N, 3) float32 — metres, world frame, z up; NaN = no return.
+    labels : same leading shape uint8, the input's own labels (e.g. the simulator's truth) or None.
+    meta : the input's scan.json (camera, poses) or {}.
+    """
+
+    name: str
+    points: np.ndarray
+    labels: np.ndarray | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def flat_points(self) -> np.ndarray:
+        return self.points.reshape(-1, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class AutoLabels:
+    """difference_labels : (N,) uint8 from equation 2. labelled_map : Section III-C's depth map, whose
+    point_labels (N,) are the final labels. unreferenced : fraction of points in cells without empty-bin points."""
+
+    difference_labels: np.ndarray
+    labelled_map: LabelledMap
+    unreferenced: float
+
+    @property
+    def point_labels(self) -> np.ndarray:
+        return self.labelled_map.point_labels
+
+
+def autolabel_points(points: np.ndarray, reference: EmptyReference, *, name: str, config: AutolabelConfig,
+                     preprocess: PreprocessConfig) -> AutoLabels:
+    """Equation 2, the alignment check, then the closed labelled depth map, for one (N, 3) cloud."""
+    difference = label_by_difference(points, reference, d_max=config.d_max,
+                                     check_neighbours=config.check_neighbours)
+    check_alignment(name, points, difference, reference)
+    labelled = label_depth_map(points, difference, pixel_size=preprocess.pixel_size,
+                               pixel_size_rule=preprocess.pixel_size_rule, frame_size=preprocess.frame_size,
+                               fill_kernel=preprocess.fill_kernel, closing_kernel=config.closing_kernel,
+                               roi=preprocess.roi)
+    return AutoLabels(difference_labels=difference, labelled_map=labelled,
+                      unreferenced=unreferenced_fraction(points, reference))
+
+
+def label_agreement(predicted: np.ndarray, truth: np.ndarray) -> dict:
+    """Per-point IoU of predicted labels against the input's own labels (points IGNORE in either left out)."""
+    from binseg.evaluation.metrics import confusion_matrix, iou_per_class, mean_iou
+
+    keep = (predicted != IGNORE) & (truth != IGNORE)
+    confusion = confusion_matrix(predicted[keep], truth[keep])
+    ious = iou_per_class(confusion)
+    return {"mean_iou": mean_iou(confusion), "background_iou": float(ious[0]), "workpiece_iou": float(ious[1])}
+
+
+def _scan_meta(scan: InputScan, labels: AutoLabels, config: AutolabelConfig) -> dict:
+    meta = {key: value for key, value in scan.meta.items() if key not in ("label_source", "autolabel")}
+    meta.update({"label_source": "auto", "source": scan.meta.get("source", "real"), "bin_id": config.bin_id,
+                 "input": scan.name})
+    counts = {"num_points": int(np.isfinite(scan.flat_points).all(axis=1).sum()),
+              "num_workpiece_difference": int((labels.difference_labels == 1).sum()),
+              "num_workpiece": int((labels.point_labels == 1).sum()),
+              "unreferenced_fraction": labels.unreferenced}
+    if scan.labels is not None:
+        truth = scan.labels.reshape(-1)
+        counts["agreement_with_input_labels"] = {
+            "difference": label_agreement(labels.difference_labels, truth),
+            "closed": label_agreement(labels.point_labels, truth)}
+    meta["autolabel"] = counts
+    return meta
+
+
+def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: Iterable[InputScan], *,
+                            config: AutolabelConfig, preprocess: PreprocessConfig, num_scans: int | None = None,
+                            info: dict | None = None, overwrite: bool = False) -> dict:
+    """Label every filled scan and write the dataset to out; returns a summary dict.
+
+    Everything is written into a hidden sibling folder and renamed to out only when all scans are done,
+    so bad input or a crash never leaves a half-written dataset. out must not exist unless overwrite.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"output folder {out} already exists; choose another --out or pass --overwrite")
+    if out.exists() and not (out.is_dir() and ((out / "dataset.json").is_file() or not any(out.iterdir()))):
+        # --overwrite replaces a dataset, never a folder of someone's other files.
+        raise InputError(f"--out {out} must be a binseg dataset or an empty folder to be overwritten, got a "
+                         "folder of other files; choose another --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        atomic_write_npz(empty_bin_cloud_path(partial, config.bin_id), points=reference.points)
+        agreements, count, unreferenced = [], 0, []
+        for scan_id, scan in enumerate(tqdm(filled_scans, total=num_scans, desc="autolabel", unit="scan",
+                                            disable=None)):
+            labels = autolabel_points(scan.flat_points, reference, name=scan.name, config=config,
+                                      preprocess=preprocess)
+            labelled = labels.labelled_map
+            folder = scan_dir(partial, scan_id)
+            write_label_map(label_map_path(folder, "auto"), LabelMapRecord(
+                cells=labelled.cells, grid=labelled.depth_map.grid, point_labels=labels.point_labels,
+                raw_cells=labelled.raw_cells))
+            meta = _scan_meta(scan, labels, config)
+            write_scan(partial, scan_id, Scan(points=scan.points, labels=labels.point_labels.reshape(
+                scan.points.shape[:-1]), meta=meta))
+            if "agreement_with_input_labels" in meta["autolabel"]:
+                agreements.append(meta["autolabel"]["agreement_with_input_labels"])
+            unreferenced.append(labels.unreferenced)
+            count += 1
+        if count == 0:
+            raise InputError("filled scans must be at least one, got none; pass --filled")
+        summary = {"num_scans": count, "empty_bins": {config.bin_id: {
+            "num_scans": reference.num_scans, "num_points": reference.num_points}},
+            "mean_unreferenced_fraction": float(np.mean(unreferenced))}
+        if agreements:
+            summary["mean_iou_vs_input_labels"] = {
+                stage: float(np.mean([a[stage]["mean_iou"] for a in agreements])) for stage in ("difference", "closed")}
+        write_dataset_info(partial, {"name": out.name, "source": "real", "label_source": "auto",
+                                     "autolabel": config.to_json(), "preprocess": preprocess.to_json(),
+                                     **summary, **(info or {})})
+        _replace_folder(partial, out)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    return summary
+
+
+def _replace_folder(partial: Path, out: Path) -> None:
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(partial, out)

@@ -1,0 +1,69 @@
+"""Files that auto-labelling and the label editor add to the dataset layout of binseg.io.layout.
+
+    <dataset>/empty_bins/<bin_id>/cloud.npz     points (M, 3) float32: the merged empty-bin reference
+    <dataset>/scans/NNNNNN/label_map_auto.npz   the automatic labelled depth map (kept when corrected)
+    <dataset>/scans/NNNNNN/label_map_manual.npz the corrected labelled depth map (label editor)
+
+A label map holds cells (rows, cols) uint8 (row 0 = lowest y, BACKGROUND / WORKPIECE / IGNORE), the grid
+(origin_xy, pixel_size in metres, shape) and point_labels (N,) uint8 in the scan's point order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.io.atomic import atomic_write_npz
+from binseg.types import Grid
+
+LABEL_MAP_SOURCES = ("auto", "manual")
+
+
+def empty_bin_cloud_path(dataset: Path, bin_id: str) -> Path:
+    return Path(dataset) / "empty_bins" / bin_id / "cloud.npz"
+
+
+def label_map_path(scan_folder: Path, source: str) -> Path:
+    if source not in LABEL_MAP_SOURCES:
+        raise InputError(f"label map source must be one of {', '.join(LABEL_MAP_SOURCES)}, got {source!r}")
+    return Path(scan_folder) / f"label_map_{source}.npz"
+
+
+@dataclass(frozen=True, eq=False)
+class LabelMapRecord:
+    """cells (rows, cols) uint8 on grid; point_labels (N,) uint8; raw_cells (rows, cols) uint8 or None
+    (the map before closing, auto maps only)."""
+
+    cells: np.ndarray
+    grid: Grid
+    point_labels: np.ndarray
+    raw_cells: np.ndarray | None = None
+
+
+def write_label_map(path: Path, record: LabelMapRecord) -> Path:
+    arrays = {"cells": record.cells.astype(np.uint8), "point_labels": record.point_labels.astype(np.uint8),
+              "grid_origin_xy": np.asarray(record.grid.origin_xy, np.float64),
+              "grid_pixel_size": np.asarray(record.grid.pixel_size, np.float64),
+              "grid_shape": np.asarray(record.grid.shape, np.int64)}
+    if record.raw_cells is not None:
+        arrays["raw_cells"] = record.raw_cells.astype(np.uint8)
+    return atomic_write_npz(path, **arrays)
+
+
+def read_label_map(path: Path) -> LabelMapRecord:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+        grid = Grid(origin_xy=tuple(arrays["grid_origin_xy"].tolist()),
+                    pixel_size=float(arrays["grid_pixel_size"]), shape=tuple(arrays["grid_shape"].tolist()))
+        record = LabelMapRecord(cells=arrays["cells"], grid=grid, point_labels=arrays["point_labels"],
+                                raw_cells=arrays.get("raw_cells"))
+    except (OSError, ValueError, KeyError, EOFError) as error:
+        raise InputError(f"label map {path} is damaged or not a label map ({error})")
+    if record.cells.shape != grid.shape:
+        raise InputError(f"label map {path} must hold cells of its grid shape {grid.shape}, got {record.cells.shape}")
+    return record
