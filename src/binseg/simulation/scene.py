@@ -1,0 +1,217 @@
+"""One simulated scene: parts dropped into a bin, scanned at several fill levels of the same drop sequence.
+
+simulate_scene(bin=..., workpiece=..., ...) -> list[Scan] (in memory; dataset.py writes them). Each Scan:
+points (H, W, 3) float32 world frame (z up, floor top at z = 0), NaN = no return; labels (H, W) uint8
+0 / 1 / 255 (no return); semantic (H, W) uint8 0 none, 1 floor, 2 bin, 3 workpiece; instances (H, W)
+uint16 (k = part k, 0 = no part). Semantic and instances describe the surface each pixel looks at, also
+where the sensor returned nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.io.layout import Scan
+from binseg.simulation.bins import Bin, resolve_bin
+from binseg.simulation.noise import NoiseModel, apply_noise, resolve_noise
+from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION, Camera, RayScene, camera_rays, look_down_camera
+from binseg.simulation.workpieces import RANDOM_NAME, Workpiece, random_workpiece, resolve_workpiece
+from binseg.types import BACKGROUND, IGNORE, WORKPIECE
+
+SEMANTIC_NONE, SEMANTIC_FLOOR, SEMANTIC_BIN, SEMANTIC_WORKPIECE = 0, 1, 2, 3
+#: The fullest box holds this many parts at most (the paper: 30 to 130 depending on sizes).
+MAX_PARTS = 130
+MIN_FULL_PARTS = 5
+#: Fraction of the bin volume a loose pile of parts fills, counted with each part's bounding box.
+PACKING = 0.25
+SCANS_PER_SCENE = 4
+
+
+def _version() -> str:
+    from binseg import __version__
+
+    return __version__
+
+
+def check_part_fits(bin: Bin, part: Workpiece) -> None:
+    """Refuse a part that cannot lie in the bin: its middle extent must fit the bin's shorter side, and
+    its longest extent the floor diagonal."""
+    extents = np.sort(part.extents)[::-1]
+    length, width = sorted(bin.inner_size[:2], reverse=True)
+    if extents[1] > width or extents[0] > math.hypot(length, width):
+        size = " x ".join(f"{v * 1000:.0f}" for v in part.extents)
+        inner = " x ".join(f"{v * 1000:.0f}" for v in bin.inner_size)
+        raise InputError(f"workpiece {part.name} ({size} mm) must fit into bin {bin.name} (inside {inner} mm); "
+                         "choose a larger bin, or check the CAD units (--units)")
+
+
+def full_bin_count(bin: Bin, part: Workpiece | None) -> int:
+    """Parts in a full bin: bin volume * PACKING / part bounding-box volume, and at most what covers the
+    floor about three layers deep for flat parts, clipped to [MIN_FULL_PARTS, MAX_PARTS]."""
+    if part is None:
+        return MAX_PARTS // 2
+    inner = np.asarray(bin.inner_size)
+    extents = np.sort(part.extents)[::-1]
+    by_volume = inner.prod() * PACKING / max(float(extents.prod()), 1e-9)
+    by_area = 3 * inner[0] * inner[1] / max(float(extents[0] * extents[1]), 1e-9)
+    return int(np.clip(min(by_volume, by_area), MIN_FULL_PARTS, MAX_PARTS))
+
+
+def fill_counts(num_parts: int, scans: int, rng: np.random.Generator) -> list[int]:
+    """Part counts at which to scan, increasing: one random count in each of the first scans - 1 equal
+    slices of 1..num_parts (so a sequence covers low and high fill levels), and num_parts last."""
+    if num_parts == 0:
+        return [0] * scans
+    edges = np.linspace(0, num_parts, scans + 1)
+    counts = [int(np.clip(math.ceil(rng.uniform(edges[i], edges[i + 1])), 1, num_parts)) for i in range(scans - 1)]
+    return list(np.maximum.accumulate(counts + [num_parts]))
+
+
+def camera_for_bin(bin: Bin, *, resolution: int = RESOLUTION, height: float = CAMERA_HEIGHT) -> Camera:
+    return look_down_camera(half_extent_xy=bin.outer_half_xy, rim_z=bin.rim_z, ground_z=bin.ground_z,
+                            resolution=resolution, height=height)
+
+
+def _ground_mesh(bin: Bin, size: float = 10.0):
+    z = bin.ground_z
+    vertices = np.array([[-size, -size, z], [size, -size, z], [size, size, z], [-size, size, z]], dtype=np.float64)
+    return vertices, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int64)
+
+
+def _transform(vertices: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    return vertices @ pose[:3, :3].T + pose[:3, 3]
+
+
+def render_scan(bin: Bin, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera, noise: NoiseModel,
+                rng: np.random.Generator) -> dict:
+    """Ray cast the scene and apply the noise model.
+
+    Returns a dict of arrays: points (H, W, 3) float32, labels, semantic (uint8), instances (uint16),
+    ideal_depth and depth (H, W) float32 metres along the optical axis (NaN = none).
+    """
+    scene = RayScene()
+    scene.add(bin.vertices, bin.faces)                    # mesh 0: the bin
+    scene.add(*_ground_mesh(bin))                        # mesh 1: the ground
+    for part, pose in zip(parts, poses):                 # mesh 2 + k: part k + 1
+        scene.add(_transform(part.vertices, pose), part.faces)
+    origin, directions = camera_rays(camera)
+    hits = scene.cast(origin, directions)
+    semantic_of_mesh = np.array([SEMANTIC_BIN, SEMANTIC_FLOOR] + [SEMANTIC_WORKPIECE] * len(parts), dtype=np.uint8)
+    hit = hits.geometry >= 0
+    semantic = np.where(hit, semantic_of_mesh[np.maximum(hits.geometry, 0)], SEMANTIC_NONE).astype(np.uint8)
+    instances = np.where(hits.geometry >= 2, hits.geometry - 1, 0).astype(np.uint16)
+    ideal = np.where(hit, hits.t, np.nan).astype(np.float32)
+    normals = hits.normal.astype(np.float64)
+    # Open3D's normals follow the triangle winding; face them toward the camera.
+    flip = np.sum(normals * directions, axis=-1) > 0
+    normals = np.where(flip[..., None], -normals, normals)
+    depth = apply_noise(noise, depth=ideal, points=hits.points, normals=normals,
+                        is_workpiece=semantic == SEMANTIC_WORKPIECE, camera=camera, ray_scene=scene, rng=rng)
+    points = (origin + directions * depth[..., None].astype(np.float64)).astype(np.float32)
+    labels = np.where(semantic == SEMANTIC_WORKPIECE, WORKPIECE, BACKGROUND).astype(np.uint8)
+    labels[~np.isfinite(depth)] = IGNORE
+    return {"points": points, "labels": labels, "semantic": semantic, "instances": instances,
+            "ideal_depth": ideal, "depth": depth}
+
+
+def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator) -> list[Workpiece]:
+    if workpiece == RANDOM_NAME:
+        return [random_workpiece(rng) for _ in range(num_parts)]
+    return [workpiece] * num_parts
+
+
+def simulate_scene(*, bin: str | Path | Bin = "euro_quarter", workpiece: str | Path | Workpiece = "plate_holes",
+                   num_parts: int | None = None, noise: str | NoiseModel = "phoxi", seed: int = 0,
+                   resolution: int = RESOLUTION, scans_per_scene: int = SCANS_PER_SCENE,
+                   camera_height: float = CAMERA_HEIGHT, units: str = "mm", bin_units: str = "m") -> list[Scan]:
+    """Drop parts into a bin and scan it at increasing fill levels of one drop sequence.
+
+    bin, workpiece : built-in names (list_bins(), list_workpieces()), mesh file paths, or models;
+        workpiece "random" draws a different random shape for every part.
+    num_parts : parts in the full bin (0 = empty bin scans); None draws it between 20 % and 100 % of
+        full_bin_count().
+    noise : "ideal", "phoxi", ... or a NoiseModel.
+    seed : everything random (part count, drop spots and orientations, noise) follows from it.
+    resolution : camera image side, pixels. units, bin_units : units of CAD files.
+    Returns scans_per_scene Scans (points (resolution, resolution, 3) float32, world frame, metres).
+
+    Examples
+    --------
+    >>> scans = simulate_scene(bin="euro_eighth", workpiece="washer", num_parts=2, noise="ideal",
+    ...                        resolution=32, scans_per_scene=1)
+    >>> scans[0].points.shape, scans[0].meta["num_parts"]
+    ((32, 32, 3), 2)
+    """
+    from binseg.simulation.physics import DropPhysics
+
+    if isinstance(resolution, bool) or int(resolution) != resolution or not 8 <= resolution <= 4096:
+        raise InputError(f"resolution must be an integer number of pixels in 8..4096, got {resolution!r}")
+    if isinstance(scans_per_scene, bool) or int(scans_per_scene) != scans_per_scene or scans_per_scene < 1:
+        raise InputError(f"scans per scene must be a positive integer, got {scans_per_scene!r}")
+    if num_parts is not None and (int(num_parts) != num_parts or not 0 <= num_parts <= 1000):
+        raise InputError(f"number of parts must be an integer in 0..1000, got {num_parts!r}")
+    bin_model = resolve_bin(bin, units=bin_units)
+    part_model = resolve_workpiece(workpiece, units=units)
+    noise_model = resolve_noise(noise)
+    if isinstance(part_model, Workpiece):
+        check_part_fits(bin_model, part_model)
+    rng = np.random.default_rng(seed)
+    full = full_bin_count(bin_model, part_model if isinstance(part_model, Workpiece) else None)
+    if num_parts is None:
+        num_parts = int(rng.integers(max(1, full // 5), full + 1))
+    parts = _scene_parts(part_model, int(num_parts), rng)
+    camera = camera_for_bin(bin_model, resolution=int(resolution), height=camera_height)
+    counts = fill_counts(int(num_parts), int(scans_per_scene), rng)
+    scans = []
+    with DropPhysics(bin_model) as physics:
+        dropped = 0
+        for index, count in enumerate(counts):
+            physics.drop(parts[dropped:count], rng)
+            dropped = count
+            poses = physics.poses()
+            arrays = render_scan(bin_model, physics.parts, poses, camera, noise_model, rng)
+            meta = _scan_meta(bin_model, part_model, physics.parts, poses, camera, noise_model, seed=seed,
+                              index=index, dropped=count, full=full, num_parts=int(num_parts))
+            scans.append(Scan(points=arrays["points"], labels=arrays["labels"], semantic=arrays["semantic"],
+                              instances=arrays["instances"], meta=meta, name=f"scene{seed}_{index}"))
+    return scans
+
+
+def simulate_empty_scan(*, bin: str | Path | Bin = "euro_quarter", noise: str | NoiseModel = "phoxi", seed: int = 0,
+                        resolution: int = RESOLUTION, camera_height: float = CAMERA_HEIGHT,
+                        bin_units: str = "m") -> Scan:
+    """A scan of the empty bin with the same camera and noise model as simulate_scene's scans of it
+    (for auto-labelling by difference). The noise differs with the seed; the geometry does not."""
+    return simulate_scene(bin=bin, workpiece="washer", num_parts=0, noise=noise, seed=seed, resolution=resolution,
+                          scans_per_scene=1, camera_height=camera_height, bin_units=bin_units)[0]
+
+
+def _scan_meta(bin: Bin, workpiece, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera,
+               noise: NoiseModel, *, seed: int, index: int, dropped: int, full: int, num_parts: int) -> dict:
+    part_records = [{"instance": k + 1, "workpiece": part.name, "T_world_from_part": pose.round(9).tolist(),
+                     **({"shape": part.params} if workpiece == RANDOM_NAME else {})}
+                    for k, (part, pose) in enumerate(zip(parts, poses))]
+    workpiece_name = workpiece if isinstance(workpiece, str) else workpiece.name
+    workpiece_params = {} if isinstance(workpiece, str) else workpiece.params
+    return {
+        "label_source": "sim",
+        "source": "sim",
+        "camera": camera.to_json(),
+        "bin": {"name": bin.name, **bin.params},
+        "workpiece": {"name": workpiece_name, **workpiece_params},
+        "num_parts": len(parts),
+        "num_dropped": dropped,
+        "num_parts_full_sequence": num_parts,
+        "full_bin_count": full,
+        "fill_level": round(len(parts) / full, 4),
+        "parts": part_records,
+        "noise": noise.to_json(),
+        "seed": int(seed),
+        "scan_in_scene": index,
+        "semantic_classes": {"0": "none", "1": "floor", "2": "bin", "3": "workpiece"},
+        "binseg_version": _version(),
+    }
