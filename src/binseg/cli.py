@@ -16,6 +16,7 @@ from binseg._checks import InputError
 COMMAND_MODULES = (
     "binseg.commands",
     "binseg.autolabel.command",
+    "binseg.simulation.command",
 )
 
 
