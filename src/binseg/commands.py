@@ -116,22 +116,123 @@ def _run_project(args) -> int:
     return 0
 
 
-def _run_demo(args) -> int:
-    from binseg.pipeline import preprocess, frame_mask_to_labels
-    from binseg.config import PreprocessConfig
-    from binseg.synthetic import make_toy_scene
-    from binseg.pictures import overlay_labels, write_png
+CLOUD_GLOB_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".pts", ".csv", ".txt", ".png")
 
-    cloud = make_toy_scene(seed=args.seed)
-    prepared = preprocess(cloud, PreprocessConfig(frame_size=512))
-    write_projection_outputs(args.out, prepared, extra={"input": "built-in toy scene", "seed": args.seed})
-    # No network yet: round-trip the ground-truth labels through the frame to show stage 5.
-    labels = frame_mask_to_labels(prepared.frame_labels == 1, prepared)
-    agree = float((labels == cloud.labels).mean())
-    write_png(args.out / "labels.png", overlay_labels(prepared.filled, prepared.cell_labels))
-    print(f"toy scene: {cloud.num_points} points, {prepared.summary()['empty_fraction']:.1%} empty cells, "
-          f"labels back on points agree with ground truth for {agree:.2%}; pictures in {args.out}")
+
+def expand_inputs(inputs: list[str]) -> list[Path]:
+    """Files, folders (their cloud files, sorted) and globs -> a list of files; each must exist."""
+    import glob
+
+    files: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in CLOUD_GLOB_SUFFIXES and p.is_file())
+            if not found:
+                raise InputError(f"input folder {path} holds no point-cloud file ({', '.join(CLOUD_GLOB_SUFFIXES)})")
+            files += found
+        elif any(char in item for char in "*?["):
+            matches = sorted(Path(p) for p in glob.glob(item))
+            if not matches:
+                raise InputError(f"input pattern {item!r} matches no file")
+            files += matches
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"input cloud not found: {path}")
+    return files
+
+
+def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_info: dict,
+                         timings_ms: dict) -> dict[str, bytes | dict | np.ndarray]:
+    """Everything one scan writes, in memory, so nothing is written before all of it is ready."""
+    from binseg.io.clouds import ply_bytes
+    from binseg.pictures import encode_png, overlay_labels
+    from binseg.pipeline import split_cloud
+
+    flat_labels = result.labels.reshape(-1)
+    workpiece, background = split_cloud(points.reshape(-1, 3), flat_labels)
+    grid = result.prepared.depth_map.grid
+    report = {
+        "input": input_name,
+        "model": {k: model_info[k] for k in ("path", "arch") if k in model_info},
+        "counts": {"points": int(flat_labels.size), "missing_points": result.num_missing,
+                   "workpiece_points": int(len(workpiece)), "background_points": int(len(background)),
+                   "workpiece_cells": int(result.cell_mask.sum())},
+        "labels_shape": list(result.labels.shape),
+        "grid": grid.to_json(),
+        "framing": result.prepared.framing.to_json(),
+        "empty_fraction": result.prepared.summary()["empty_fraction"],
+        "timings_ms": timings_ms,
+    }
+    return {
+        "workpiece.ply": ply_bytes(workpiece),
+        "background.ply": ply_bytes(background),
+        "labels.npy": result.labels.astype(np.uint8),
+        "mask.png": encode_png(result.cell_mask.astype(np.uint8)[::-1] * 255),
+        "overlay.png": encode_png(overlay_labels(result.prepared.filled, result.cell_mask)),
+        "report.json": report,
+    }
+
+
+def write_outputs(out: Path, outputs: dict) -> None:
+    from binseg.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_npy
+
+    for name, value in outputs.items():
+        if isinstance(value, dict):
+            atomic_write_json(out / name, value)
+        elif isinstance(value, np.ndarray):
+            atomic_write_npy(out / name, value)
+        else:
+            atomic_write_bytes(out / name, value)
+
+
+def segment_file(segmenter, path: Path, out: Path, args) -> dict:
+    start = time.perf_counter()
+    cloud = load_input_cloud(path, args)
+    load_ms = (time.perf_counter() - start) * 1e3
+    points = cloud.points.reshape(cloud.organized_shape + (3,)) if cloud.organized_shape else cloud.points
+    result = segmenter.segment(points)
+    timings = {"load": load_ms, **{k: v for k, v in result.timings_ms.items() if k != "segment_total"}}
+    write_start = time.perf_counter()
+    outputs = segmentation_outputs(points, result, input_name=str(path), model_info=segmenter.info,
+                                   timings_ms=timings)
+    report = outputs["report.json"]
+    timings["write"] = (time.perf_counter() - write_start) * 1e3  # encoding; the disk writes follow
+    write_outputs(out, {k: v for k, v in outputs.items() if k != "report.json"})
+    timings["write"] = (time.perf_counter() - write_start) * 1e3
+    timings["total"] = (time.perf_counter() - start) * 1e3
+    report["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    write_outputs(out, {"report.json": report})
+    return report
+
+
+def _run_segment(args) -> int:
+    from binseg.segment import Segmenter
+
+    files = expand_inputs(args.inputs)
+    segmenter = Segmenter.load(args.model, backend=args.backend,
+                               pixel_size_rule="auto" if args.pixel_size_auto else None)
+    names = [f.stem for f in files]
+    use_subfolders = len(files) > 1
+    if use_subfolders and len(set(names)) != len(names):
+        names = [f"{i:04d}_{f.stem}" for i, f in enumerate(files)]
+    from tqdm import tqdm
+
+    for path, name in tqdm(list(zip(files, names)), desc="segment", unit="scan", disable=len(files) < 3):
+        out = args.out / name if use_subfolders else args.out
+        report = segment_file(segmenter, path, out, args)
+        counts, timings = report["counts"], report["timings_ms"]
+        print(f"{path}: {counts['workpiece_points']} workpiece / {counts['background_points']} background points "
+              f"({counts['missing_points']} missing) in {timings['total']:.0f} ms "
+              f"(network {timings['network']:.0f} ms) -> {out}")
     return 0
+
+
+def _run_demo(args) -> int:
+    from binseg.demo import run_demo
+
+    return run_demo(out=args.out, seed=args.seed, model=args.model, backend=args.backend)
 
 
 def register(subparsers) -> None:
@@ -144,7 +245,25 @@ def register(subparsers) -> None:
     add_preprocess_arguments(parser)
     parser.set_defaults(handler=_run_project)
 
-    demo = subparsers.add_parser("demo", help="run the pipeline on a built-in scene and write pictures")
+    segment = subparsers.add_parser(
+        "segment", help="label every point of a scan workpiece or background",
+        description="Segment scans with a trained model (default: the shipped model). Writes per scan "
+                    "workpiece.ply, background.ply, labels.npy (uint8 per input point, input order), mask.png, "
+                    "overlay.png and report.json (counts, per-stage times in ms).")
+    segment.add_argument("inputs", nargs="+", help="cloud files, folders or glob patterns")
+    segment.add_argument("--out", type=Path, required=True, help="output folder (one subfolder per scan if several)")
+    segment.add_argument("--model", type=Path, default=None, help="binseg checkpoint .pt or exported .onnx "
+                                                                  "(default: the shipped model)")
+    segment.add_argument("--backend", choices=("torch", "onnx"), default="torch",
+                         help="inference engine (onnx = onnxruntime on the CPU)")
+    segment.add_argument("--pixel-size-auto", action="store_true",
+                         help="let a bin larger than the model's frame use a coarser listed pixel size")
+    add_input_arguments(segment)
+    segment.set_defaults(handler=_run_segment)
+
+    demo = subparsers.add_parser("demo", help="simulate a fresh bin, segment it, print IoU and timings")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=int, default=None, help="scene seed (default: a fresh one)")
+    demo.add_argument("--model", type=Path, default=None, help="model (default: the shipped model)")
+    demo.add_argument("--backend", choices=("torch", "onnx"), default="torch")
     demo.set_defaults(handler=_run_demo)

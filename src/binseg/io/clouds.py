@@ -259,10 +259,14 @@ def read_cloud(
 
 
 def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
-    """Binary little-endian PLY, written atomically.
+    """Binary little-endian PLY, written atomically. points : (N, 3) float32, metres. colors : (N, 3) uint8."""
+    return atomic_write_bytes(path, ply_bytes(points, colors))
+
+
+def ply_bytes(points: np.ndarray, colors: np.ndarray | None = None) -> bytes:
+    """Binary little-endian PLY file content.
 
     Hand-written (a header and one tobytes) so that the segmentation path needs no Open3D import.
-    points : (N, 3) float32, metres. colors : (N, 3) uint8 or None.
     """
     points = np.ascontiguousarray(points, dtype="<f4").reshape(-1, 3)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
@@ -277,4 +281,4 @@ def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | 
     if colors is not None:
         colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
         record["red"], record["green"], record["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
-    return atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + record.tobytes())
+    return ("\n".join(header) + "\n").encode() + record.tobytes()
