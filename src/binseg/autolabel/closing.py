@@ -56,9 +56,13 @@ def close_labels(cell_labels: np.ndarray, *, kernel: int) -> np.ndarray:
     if kernel == 1:
         return cell_labels.astype(np.uint8, copy=True)
     is_workpiece = (cell_labels == WORKPIECE).astype(np.uint8)
-    # OpenCV's default border for dilation and erosion never adds or removes anything at the image
-    # edge, so a part touching the border is not eaten away.
-    closed = cv2.morphologyEx(is_workpiece, cv2.MORPH_CLOSE, np.ones((int(kernel), int(kernel)), np.uint8))
+    # Beyond the map edge the labels are unknown: padding with a copy of the edge neither erodes a part
+    # that touches it nor closes a background strip along it (OpenCV's default border counts the outside
+    # as workpiece during the erosion, and BORDER_REPLICATE replicates the already dilated edge).
+    pad = 2 * (int(kernel) // 2)
+    padded = np.pad(is_workpiece, pad, mode="edge")
+    closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, np.ones((int(kernel), int(kernel)), np.uint8))
+    closed = closed[pad:pad + cell_labels.shape[0], pad:pad + cell_labels.shape[1]]
     out = cell_labels.astype(np.uint8, copy=True)
     out[(closed > 0) & (cell_labels != IGNORE)] = WORKPIECE
     return out

@@ -1,0 +1,124 @@
+"""`binseg autolabel` end to end on toy scenes: the dataset it writes, and every bad-input branch."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from binseg.autolabel.files import empty_bin_cloud_path, label_map_path, read_label_map
+from binseg.cli import main
+from binseg.io.layout import read_dataset_info, read_dataset_scans, scan_dir
+from binseg.synthetic import make_toy_scene
+from binseg.types import WORKPIECE
+
+TOY = dict(bin_size=(0.06, 0.05), part_size=(0.02, 0.012), num_parts=2, spacing=0.001, dropout=0.1)
+
+
+@pytest.fixture
+def scans(tmp_path):
+    """Two empty-bin scans and two filled scans of the same toy bin, as .npy files (world frame)."""
+    paths = {}
+    for name, seed, parts in (("empty_a", 10, 0), ("empty_b", 11, 0), ("filled_a", 12, 2), ("filled_b", 13, 3)):
+        cloud = make_toy_scene(seed=seed, **{**TOY, "num_parts": parts})
+        paths[name] = tmp_path / f"{name}.npy"
+        np.save(paths[name], cloud.points)
+        paths[name + "_labels"] = cloud.labels
+    return paths
+
+
+def _run(*argv):
+    return main(["autolabel", *map(str, argv)])
+
+
+def test_writes_a_dataset_training_reads(scans, tmp_path, capsys):
+    out = tmp_path / "auto"
+    assert _run("--empty", scans["empty_a"], scans["empty_b"], "--filled", scans["filled_a"], scans["filled_b"],
+                "--out", out) == 0
+    assert "labelled 2 scans against" in capsys.readouterr().out
+    info = read_dataset_info(out)
+    assert info["label_source"] == "auto" and info["autolabel"]["cell_size"] == 0.002
+    read = read_dataset_scans(out)
+    assert [scan.meta["label_source"] for scan in read] == ["auto", "auto"]
+    for scan, truth in zip(read, (scans["filled_a_labels"], scans["filled_b_labels"])):
+        np.testing.assert_array_equal(scan.points, np.load(scans["filled_a" if scan.name == "000000" else "filled_b"]))
+        agree = (scan.labels == truth).mean()
+        assert agree > 0.98, agree  # closing moves only cells at part borders
+        assert scan.meta["autolabel"]["num_workpiece"] == int((scan.labels == WORKPIECE).sum())
+    reference = np.load(empty_bin_cloud_path(out, "bin0"))["points"]
+    assert len(reference) == len(np.load(scans["empty_a"])) + len(np.load(scans["empty_b"]))
+    label_map = read_label_map(label_map_path(scan_dir(out, 0), "auto"))
+    assert label_map.cells.shape == label_map.grid.shape and label_map.raw_cells is not None
+    np.testing.assert_array_equal(label_map.point_labels, read[0].labels)
+    assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]
+
+
+def test_dataset_input_reports_agreement_with_its_labels(scans, tmp_path, capsys):
+    out = tmp_path / "auto"
+    assert _run("--empty", scans["empty_a"], "--filled", scans["filled_a"], "--out", out, "--cell-size", "3",
+                "--d-max", "2.5", "--no-neighbours", "--closing-kernel", "1", "--bin-id", "left") == 0
+    again = tmp_path / "again"
+    assert _run("--empty", scans["empty_a"], "--filled", out, "--out", again, "--closing-kernel", "1",
+                "--cell-size", "3", "--d-max", "2.5", "--no-neighbours") == 0
+    # The first run's labels are per cell; the same rule and grid give them back exactly after the
+    # per-cell step, and per point up to the points that share a cell with a taller one.
+    printed = capsys.readouterr().out
+    assert re.search(r"mean IoU vs the inputs' labels 9\d\.\d\d% -> 100\.00% after closing", printed), printed
+    info = json.loads((out / "dataset.json").read_text())
+    assert info["autolabel"] == {"cell_size": 0.003, "d_max": 0.0025, "check_neighbours": False,
+                                 "closing_kernel": 1, "bin_id": "left"}
+    assert empty_bin_cloud_path(out, "left").is_file()
+
+
+def _fails(capsys, *argv, match):
+    assert _run(*argv) == 2
+    error = capsys.readouterr().err
+    assert match in error, error
+
+
+def test_bad_input(scans, tmp_path, capsys):
+    out = tmp_path / "out"
+    empty, filled = scans["empty_a"], scans["filled_a"]
+    _fails(capsys, "--empty", tmp_path / "nope.ply", "--filled", filled, "--out", out,
+           match="empty scan not found")
+    _fails(capsys, "--empty", empty, "--filled", tmp_path / "nope.ply", "--out", out,
+           match="filled scan not found")
+    shifted = tmp_path / "shifted.npy"
+    np.save(shifted, np.load(filled) + np.float32(0.05) * np.array([1, 0, 0], np.float32))
+    _fails(capsys, "--empty", empty, "--filled", filled, shifted, "--out", out,
+           match="shifted.npy must overlap the empty-bin scans in XY")
+    millimetres = tmp_path / "mm.npy"
+    np.save(millimetres, np.load(filled) * 1000)
+    _fails(capsys, "--empty", empty, "--filled", millimetres, "--out", out, match="must overlap the empty-bin")
+    _fails(capsys, "--empty", empty, shifted, "--filled", filled, "--out", out,
+           match="empty scan " + str(shifted) + " must show the same bin")
+    broken = tmp_path / "broken.ply"
+    broken.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\n")
+    _fails(capsys, "--empty", broken, "--filled", filled, "--out", out, match="broken.ply")
+    (tmp_path / "folder").mkdir()
+    _fails(capsys, "--empty", empty, "--filled", tmp_path / "folder", "--out", out,
+           match="is a folder but not a binseg dataset")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--d-max", "-1", match="d_max must be")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--bin-id", "../x", match="bin id must be")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--closing-kernel", "4",
+           match="closing kernel must be")
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if ".partial" in p.name]
+    with pytest.raises(SystemExit) as exit_info:
+        _run("--filled", filled, "--out", out)
+    assert exit_info.value.code == 2
+
+
+def test_out_is_never_clobbered(scans, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    args = ("--empty", scans["empty_a"], "--filled", scans["filled_a"], "--out", out)
+    _fails(capsys, *args, match="already exists; choose another --out or pass --overwrite")
+    _fails(capsys, *args, "--overwrite", match="must be a binseg dataset or an empty folder")
+    assert (out / "precious.txt").read_text() == "keep me"
+    dataset = tmp_path / "dataset"
+    assert _run(*args[:-1], dataset) == 0
+    assert _run(*args[:-1], dataset, "--overwrite", "--bin-id", "b2") == 0
+    assert empty_bin_cloud_path(dataset, "b2").is_file() and not empty_bin_cloud_path(dataset, "bin0").exists()
