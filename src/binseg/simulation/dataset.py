@@ -1,0 +1,196 @@
+"""Write a simulated dataset (io/layout.py spec): scenes -> scans on disk, resumable, shardable, parallel.
+
+Scan ids are global: scene s holds scans s * scans_per_scene ... (s + 1) * scans_per_scene - 1, and
+scene s is simulated from a seed derived from (seed, s) only, so any worker or machine (--shard I/N
+takes the scenes with s % N == I) produces the same files, and shards merge by copying folders.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.io import layout
+from binseg.simulation.scene import SCANS_PER_SCENE, simulate_scene
+from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION
+
+log = logging.getLogger(__name__)
+
+DATASET_KIND = "binseg-simulation"
+
+
+def parse_shard(text: str | tuple | None) -> tuple[int, int] | None:
+    """'I/N' (0 <= I < N) -> (I, N); None stays None.
+
+    >>> parse_shard("1/4")
+    (1, 4)
+    """
+    if text is None:
+        return None
+    if isinstance(text, tuple):
+        index, count = text
+    else:
+        try:
+            index, count = (int(v) for v in str(text).split("/"))
+        except ValueError:
+            raise InputError(f"shard must be I/N with integers, e.g. 0/4, got {text!r}")
+    if not (count >= 1 and 0 <= index < count):
+        raise InputError(f"shard must be I/N with 0 <= I < N, got {index}/{count}")
+    return int(index), int(count)
+
+
+def scene_seed(seed: int, scene: int) -> int:
+    """The seed of one scene: independent streams per scene, the same on every machine."""
+    return int(np.random.SeedSequence([int(seed), int(scene)]).generate_state(1, dtype=np.uint32)[0])
+
+
+@dataclass(frozen=True)
+class _Job:
+    out: str
+    scene: int
+    scan_ids: tuple
+    options: dict
+
+
+def _check_output_folder(out: Path, settings: dict) -> None:
+    """Refuse a folder holding another dataset's files; accept an empty one or one of these settings."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise NotADirectoryError(f"--out must be a folder, got a file: {out}")
+    info_path = layout.dataset_json_path(out)
+    if info_path.is_file():
+        info = layout.read_dataset_info(out)
+        previous = info.get("simulation")
+        if previous is None:
+            raise InputError(f"output folder {out} holds another dataset (source {info.get('source')!r}, "
+                             "not a simulation); choose a new --out")
+        differs = sorted(key for key in set(previous) | set(settings) if previous.get(key) != settings.get(key))
+        if differs:
+            detail = ", ".join(f"{key}: {previous.get(key)!r} there, {settings.get(key)!r} now" for key in differs)
+            raise InputError(f"output folder {out} holds a simulated dataset made with other settings ({detail}); "
+                             "choose a new --out, or rerun with the same settings to resume")
+        return
+    foreign = [p.name for p in out.iterdir() if p.name not in ("scans", "splits") and not p.name.startswith(".")]
+    if foreign:
+        raise InputError(f"output folder {out} holds other files ({', '.join(sorted(foreign)[:5])}) and no "
+                         "dataset.json; choose an empty or new --out")
+
+
+def _write_pictures(folder: Path, scan) -> None:
+    """depth.png (uint16 camera depth in mm, 0 = no return) and labels.png (0 / 1 / 255) for people."""
+    from binseg.pictures import write_png
+
+    camera = scan.meta["camera"]
+    pose = np.asarray(camera["T_world_from_cam"])
+    local = (scan.points.reshape(-1, 3).astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
+    depth_mm = np.nan_to_num(np.round(local[:, 2] * 1000), nan=0).clip(0, 65535).astype(np.uint16)
+    write_png(folder / "depth.png", depth_mm.reshape(scan.points.shape[:2]))
+    write_png(folder / "labels.png", scan.labels)
+
+
+def _run_job(job: _Job) -> int:
+    """Simulate one scene and write its missing scans; returns the number of scans written."""
+    out = Path(job.out)
+    scans = simulate_scene(seed=scene_seed(job.options["seed"], job.scene),
+                           **{k: v for k, v in job.options.items() if k not in ("seed", "pictures")})
+    written = 0
+    for scan_id, scan in zip(job.scan_ids, scans):
+        if layout.is_scan_complete(out, scan_id):
+            continue
+        scan.meta["scan_id"] = int(scan_id)
+        scan.meta["scene"] = int(job.scene)
+        scan.meta["dataset_seed"] = int(job.options["seed"])
+        if job.options.get("pictures", True):
+            _write_pictures(layout.scan_dir(out, scan_id), scan)
+        layout.write_scan(out, scan_id, scan)
+        written += 1
+    return written
+
+
+def simulate_dataset(out: str | Path, *, num_scans: int, bin: str = "euro_quarter", workpiece: str = "plate_holes",
+                     noise: str = "phoxi", seed: int = 0, resolution: int = RESOLUTION,
+                     scans_per_scene: int = SCANS_PER_SCENE, num_parts: int | None = None, units: str = "mm",
+                     bin_units: str = "m", camera_height: float = CAMERA_HEIGHT, workers: int = 1,
+                     shard: str | tuple | None = None, pictures: bool = True, progress: bool = True) -> Path:
+    """Simulate num_scans scans into the dataset folder `out` and return it.
+
+    Scans already complete in `out` are skipped (resume); a scan folder without scan.json is redone.
+    bin, workpiece : names or mesh files (see simulate_scene); noise : "ideal", "phoxi", ...
+    workers : local processes. shard : "I/N" to write only this machine's part of the dataset.
+    pictures : also write depth.png and labels.png per scan.
+    """
+    from binseg.simulation.bins import resolve_bin
+    from binseg.simulation.noise import resolve_noise
+    from binseg.simulation.scene import check_part_fits
+    from binseg.simulation.workpieces import Workpiece, resolve_workpiece
+
+    out = Path(out)
+    if isinstance(num_scans, bool) or int(num_scans) != num_scans or num_scans < 1:
+        raise InputError(f"number of scans must be a positive integer, got {num_scans!r}")
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise InputError(f"workers must be a positive integer, got {workers!r}")
+    shard = parse_shard(shard)
+    # Resolve every name and file here, once, so bad input fails before any work or any file is written.
+    bin_model = resolve_bin(bin, units=bin_units)
+    part_model = resolve_workpiece(workpiece, units=units)
+    noise_model = resolve_noise(noise)
+    if isinstance(part_model, Workpiece):
+        check_part_fits(bin_model, part_model)
+    settings = {"bin": str(bin), "workpiece": str(workpiece), "noise": noise_model.to_json(), "seed": int(seed),
+                "resolution": int(resolution), "scans_per_scene": int(scans_per_scene),
+                "num_parts": None if num_parts is None else int(num_parts), "units": units, "bin_units": bin_units,
+                "camera_height": float(camera_height)}
+    _check_output_folder(out, settings)
+    from binseg import __version__
+
+    layout.write_dataset_info(out, {"name": out.name, "source": "sim", "kind": DATASET_KIND,
+                                    "simulation": settings, "binseg_version": __version__,
+                                    "scan_ids": "scene s holds scans s*scans_per_scene ... (s+1)*scans_per_scene-1"})
+    options = {"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed), "resolution": int(resolution),
+               "scans_per_scene": int(scans_per_scene), "num_parts": num_parts, "units": units,
+               "bin_units": bin_units, "camera_height": float(camera_height), "pictures": pictures}
+    jobs = []
+    for scene in range(math.ceil(num_scans / scans_per_scene)):
+        if shard is not None and scene % shard[1] != shard[0]:
+            continue
+        ids = tuple(range(scene * scans_per_scene, min((scene + 1) * scans_per_scene, num_scans)))
+        if all(layout.is_scan_complete(out, i) for i in ids):
+            continue
+        jobs.append(_Job(str(out), scene, ids, options))
+    total = sum(sum(not layout.is_scan_complete(out, i) for i in job.scan_ids) for job in jobs)
+    log.info("simulating %d scans in %d scenes (%s)", total, len(jobs),
+             "nothing to do" if not jobs else f"{workers} worker{'s' if workers > 1 else ''}")
+    _run_jobs(jobs, total, workers=int(workers), progress=progress)
+    return out
+
+
+def _run_jobs(jobs: list[_Job], total: int, *, workers: int, progress: bool) -> None:
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="scan", disable=not progress or not jobs, desc="simulate") as bar:
+        if workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                bar.update(_run_job(job))
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: Open3D and pybullet keep threads and state that a forked child must not inherit.
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker) as pool:
+            futures = [pool.submit(_run_job, job) for job in jobs]
+            for future in as_completed(futures):
+                bar.update(future.result())
+
+
+def _init_worker() -> None:
+    import os
+
+    # One thread per worker process: the workers are the parallelism.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
