@@ -1,0 +1,231 @@
+"""Training data: dataset folders (binseg layout or the PhoXi example folder) -> scans -> core
+preprocess() -> standardized frame + frame labels, cached on disk as npz so that epochs after the first
+(and later runs with the same preprocessing) do not redo projection and filling; then per-sample
+augmentation (rotation, scaling, flips, crops, depth noise, dropout) on the frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.config import PreprocessConfig
+from binseg.io import layout
+from binseg.io.atomic import atomic_write_npz
+from binseg.types import IGNORE, PointCloud
+
+log = logging.getLogger(__name__)
+
+#: Bump when the cached arrays change meaning, so that old caches are not reused.
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class ScanSource:
+    """One scan of one dataset, read lazily. key : "<dataset folder name>/<scan name>"."""
+
+    key: str
+    identity: str
+    read: Callable[[], layout.Scan]
+
+
+def list_scan_sources(datasets: list[Path]) -> list[ScanSource]:
+    """Every complete scan of the given dataset folders, in order; raises InputError for an empty one."""
+    if not datasets:
+        raise InputError("data must name at least one dataset folder, got none")
+    sources: list[ScanSource] = []
+    for dataset in (Path(d) for d in datasets):
+        if not dataset.exists():
+            raise FileNotFoundError(f"dataset not found: {dataset}")
+        if layout.is_phoxi_folder(dataset) and not layout.dataset_json_path(dataset).is_file():
+            for scan in layout.read_phoxi_scans(dataset):  # three small scans: read now
+                digest = hashlib.sha256(scan.points.tobytes())
+                digest.update(b"" if scan.labels is None else scan.labels.tobytes())
+                sources.append(ScanSource(f"{dataset.name}/{scan.name}", digest.hexdigest(),
+                                          (lambda scan=scan: scan)))
+            continue
+        layout.read_dataset_info(dataset)
+        folders = layout.list_scan_dirs(dataset)
+        if not folders:
+            raise InputError(f"dataset {dataset} holds no complete scan (scans/NNNNNN/scan.json); "
+                             "simulate or record scans first")
+        for folder in folders:
+            stat = layout.cloud_path(folder).stat()
+            identity = f"{folder.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+            sources.append(ScanSource(f"{dataset.name}/{folder.name}", identity,
+                                      (lambda folder=folder: layout.read_scan(folder))))
+    return sources
+
+
+def split_sources(sources: list[ScanSource], *, val_fraction: float = 0.1, seed: int = 0,
+                  split_file: Path | None = None) -> tuple[list[ScanSource], list[ScanSource]]:
+    """(train, val): a seeded random val_fraction of the scans (at least one), or the scans listed in
+    split_file (one "<dataset>/<scan>" or "<scan>" per line) as validation."""
+    if len(sources) < 2:
+        raise InputError(f"training needs at least 2 scans (one for validation), got {len(sources)}")
+    if split_file is not None:
+        split_file = Path(split_file)
+        if not split_file.is_file():
+            raise FileNotFoundError(f"split file not found: {split_file}")
+        wanted = {line.strip() for line in split_file.read_text().splitlines() if line.strip()}
+        is_val = [s.key in wanted or s.key.split("/", 1)[1] in wanted for s in sources]
+        if not any(is_val) or all(is_val):
+            raise InputError(f"split file {split_file} must name some but not all of the {len(sources)} scans "
+                             f"as validation, got {sum(is_val)} (e.g. write '{sources[0].key}')")
+    else:
+        if not 0 < val_fraction < 1:
+            raise InputError(f"validation fraction must be between 0 and 1, got {val_fraction}")
+        num_val = min(len(sources) - 1, max(1, round(val_fraction * len(sources))))
+        chosen = set(np.random.default_rng(seed).permutation(len(sources))[:num_val].tolist())
+        is_val = [index in chosen for index in range(len(sources))]
+    train = [s for s, v in zip(sources, is_val) if not v]
+    val = [s for s, v in zip(sources, is_val) if v]
+    return train, val
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "binseg" / "frames"
+
+
+def cache_key(source: ScanSource, config: PreprocessConfig) -> str:
+    record = json.dumps({"version": CACHE_VERSION, "scan": source.identity, "preprocess": config.to_json()},
+                        sort_keys=True)
+    return hashlib.sha256(record.encode()).hexdigest()[:32]
+
+
+def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path) -> Path:
+    """The cached npz (frame (s, s) float32, labels (s, s) uint8, is_grid (s, s) bool) of one scan."""
+    from binseg.pipeline import preprocess
+
+    path = Path(cache_dir) / f"{cache_key(source, config)}.npz"
+    if path.is_file():
+        return path
+    scan = source.read()
+    if scan.labels is None:
+        raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
+                         "(simulated, auto-labelled or corrected)")
+    prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config)
+    if not (prepared.frame_labels != IGNORE).any():
+        raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
+    atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
+                     is_grid=prepared.is_grid)
+    return path
+
+
+def prepare_frames(sources: list[ScanSource], config: PreprocessConfig, cache_dir: Path | None = None, *,
+                   progress: bool = True, description: str = "frames") -> list[Path]:
+    """Cached frames of all sources (computed once, with a progress bar)."""
+    from tqdm import tqdm
+
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    return [prepare_frame(source, config, cache_dir)
+            for source in tqdm(sources, desc=f"preprocessing {description}", unit="scan", disable=not progress)]
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Random changes per sample (all off: identity). Angles in degrees; noise in standardized units
+    (1 = one standard deviation of the scan's heights); dropout is the largest fraction of pixels replaced
+    by their 5x5 median, the look of a hole that blur-k filling closed."""
+
+    rotate: bool = True
+    scale: float = 0.1
+    flip: bool = True
+    noise_std: float = 0.02
+    dropout: float = 0.02
+
+
+NO_AUGMENTATION = Augmentation(rotate=False, scale=0.0, flip=False, noise_std=0.0, dropout=0.0)
+
+
+def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
+                  augmentation: Augmentation) -> tuple[np.ndarray, np.ndarray]:
+    """(s, s) float32 frame, (s, s) uint8 labels, (s, s) bool grid -> augmented (frame, labels).
+
+    Padding stays exactly 0 with IGNORE labels, as at inference.
+    """
+    size = frame.shape[0]
+    frame = frame.copy()
+    if augmentation.dropout > 0:
+        fraction = rng.uniform(0, augmentation.dropout)
+        holes = (rng.random(frame.shape) < fraction) & is_grid
+        frame[holes] = cv2.medianBlur(frame, 5)[holes]
+    if augmentation.noise_std > 0:
+        frame += (rng.normal(0, rng.uniform(0, augmentation.noise_std), frame.shape) * is_grid).astype(np.float32)
+    angle = rng.uniform(-180, 180) if augmentation.rotate else 0.0
+    scale = rng.uniform(1 - augmentation.scale, 1 + augmentation.scale) if augmentation.scale > 0 else 1.0
+    if angle != 0.0 or scale != 1.0:
+        matrix = cv2.getRotationMatrix2D(((size - 1) / 2, (size - 1) / 2), angle, scale)
+        frame = cv2.warpAffine(frame, matrix, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
+        labels = cv2.warpAffine(labels, matrix, (size, size), flags=cv2.INTER_NEAREST, borderValue=IGNORE)
+        is_grid = cv2.warpAffine(is_grid.astype(np.uint8), matrix, (size, size), flags=cv2.INTER_NEAREST,
+                                 borderValue=0).astype(bool)
+        frame = np.where(is_grid, frame, 0).astype(np.float32)
+        labels = np.where(is_grid, labels, IGNORE).astype(np.uint8)
+    if augmentation.flip:
+        if rng.random() < 0.5:
+            frame, labels = frame[:, ::-1], labels[:, ::-1]
+        if rng.random() < 0.5:
+            frame, labels = frame[::-1], labels[::-1]
+    return np.ascontiguousarray(frame), np.ascontiguousarray(labels)
+
+
+def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.random.Generator,
+                tries: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A crop_size x crop_size window, redrawn (a few times) while it holds no labelled pixel."""
+    size = frame.shape[0]
+    for _ in range(tries):
+        row, col = rng.integers(0, size - crop_size + 1, size=2)
+        window = labels[row:row + crop_size, col:col + crop_size]
+        if (window != IGNORE).any():
+            break
+    return frame[row:row + crop_size, col:col + crop_size], window
+
+
+class FrameDataset:
+    """A torch-style dataset over cached frames: item -> ((1, c, c) float32 tensor, (c, c) int64 tensor).
+
+    Each item draws its randomness from (seed, epoch, index) so runs are reproducible and workers differ.
+    """
+
+    def __init__(self, paths: list[Path], *, augmentation: Augmentation = NO_AUGMENTATION,
+                 crop_size: int | None = None, seed: int = 0):
+        self.paths = list(paths)
+        self.augmentation = augmentation
+        self.crop_size = crop_size
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, index: int):
+        import torch
+
+        with np.load(self.paths[index]) as archive:
+            frame, labels, is_grid = archive["frame"], archive["labels"], archive["is_grid"]
+        rng = np.random.default_rng((self.seed, self.epoch, index))
+        if self.augmentation != NO_AUGMENTATION:
+            frame, labels = augment_frame(frame, labels, is_grid, rng, self.augmentation)
+        if self.crop_size and self.crop_size < frame.shape[0]:
+            frame, labels = random_crop(frame, labels, self.crop_size, rng)
+        return (torch.from_numpy(np.ascontiguousarray(frame))[None],
+                torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64)))
+
+
+def summarize_sources(sources: list[ScanSource]) -> dict:
+    """{"num_scans": n, "datasets": {name: count}} for the checkpoint's training summary."""
+    counts: dict[str, int] = {}
+    for source in sources:
+        name = source.key.split("/", 1)[0]
+        counts[name] = counts.get(name, 0) + 1
+    return {"num_scans": len(sources), "datasets": counts}

@@ -1,0 +1,250 @@
+"""`train()` (extra: lightning): dataset folders -> cached frames -> Lightning Trainer -> self-describing best.pt / last.pt.
+Readable top to bottom; the Trainer brings devices (CPU, CUDA, DDP via torchrun/SLURM), checkpoints,
+progress bars and logs."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import lightning as L
+
+from binseg._checks import InputError
+from binseg.config import PreprocessConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training option and its default (paper: Adam, learning rate 1e-5, batch 12, 350 epochs).
+
+    arch, hyper : the network (binseg.network.build); hyper defaults are the builder's.
+    crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
+    augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
+    max_minutes : stop after this wall time (the best checkpoint so far is kept).
+    cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
+    resume : continue from <out>/checkpoints/last.ckpt when it exists.
+    accelerator, devices, num_nodes, strategy : Lightning Trainer device flags.
+    """
+
+    arch: str = "unet"
+    hyper: dict = field(default_factory=dict)
+    epochs: int = 350
+    batch_size: int = 12
+    learning_rate: float = 1e-5
+    loss: str = "class_mean"
+    val_fraction: float = 0.1
+    split_file: Path | None = None
+    seed: int = 0
+    crop_size: int | None = None
+    augment: bool = True
+    scale: float = 0.1
+    noise_std: float = 0.02
+    dropout: float = 0.02
+    patch_pixels: int = 1024
+    max_minutes: float | None = None
+    cache_dir: Path | None = None
+    resume: bool = False
+    pretrained_backbone: Path | None = None
+    accelerator: str = "auto"
+    devices: str | int = "auto"
+    num_nodes: int = 1
+    strategy: str = "auto"
+    num_workers: int = 0
+    num_threads: int | None = None
+    progress: bool = True
+
+    def to_json(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+
+
+def make_train_config(**options) -> TrainConfig:
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise InputError(f"unknown training option {unknown[0]!r}; choose from: {', '.join(sorted(known))}")
+    config = TrainConfig(**options)
+    for name in ("epochs", "batch_size"):
+        if getattr(config, name) < 1:
+            raise InputError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(config, name)}")
+    if not config.learning_rate > 0:
+        raise InputError(f"learning rate must be positive, got {config.learning_rate}")
+    if config.crop_size is not None:
+        from binseg._checks import check_frame_size
+
+        check_frame_size(config.crop_size)
+    if config.pretrained_backbone is not None and config.arch != "fcn8s":
+        raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
+    return config
+
+
+def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(), **options) -> Path:
+    """Train a network on one or more labelled datasets and return the path of the best checkpoint.
+
+    data : dataset folders (binseg layout or a PhoXi example folder), mixed into one training set.
+    out : run folder: best.pt, last.pt (self-describing, see binseg.network.checkpoint), checkpoints/
+        (Lightning .ckpt, for --resume), logs/ (CSV, TensorBoard when installed), curves.png, train.json.
+    preprocess : the core preprocessing; stored in the checkpoint so inference sees the same frames.
+    options : TrainConfig fields.
+    """
+    config = make_train_config(**options)
+    if config.crop_size is not None and config.crop_size > preprocess.frame_size:
+        raise InputError(f"crop size {config.crop_size} must not exceed the frame size {preprocess.frame_size}")
+    import torch
+
+    from binseg.network.build import resolve_hyper
+    from binseg.training import dataset as frames
+    from binseg.training.module import SegmentationModule
+
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
+    out = Path(out)
+    started = time.time()
+    sources = frames.list_scan_sources([Path(d) for d in data])
+    train_sources, val_sources = frames.split_sources(sources, val_fraction=config.val_fraction, seed=config.seed,
+                                                      split_file=config.split_file)
+    train_paths = frames.prepare_frames(train_sources, preprocess, config.cache_dir, progress=config.progress,
+                                        description="training scans")
+    val_paths = frames.prepare_frames(val_sources, preprocess, config.cache_dir, progress=config.progress,
+                                      description="validation scans")
+    augmentation = (frames.Augmentation(scale=config.scale, noise_std=config.noise_std, dropout=config.dropout)
+                    if config.augment else frames.NO_AUGMENTATION)
+    train_set = frames.FrameDataset(train_paths, augmentation=augmentation, crop_size=config.crop_size,
+                                    seed=config.seed)
+    val_set = frames.FrameDataset(val_paths)
+    loader_options = dict(num_workers=config.num_workers, persistent_workers=config.num_workers > 0)
+    train_loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True,
+                                               drop_last=len(train_set) > config.batch_size, **loader_options)
+    val_loader = torch.utils.data.DataLoader(val_set, batch_size=config.batch_size, **loader_options)
+
+    L.seed_everything(config.seed, verbose=False)
+    hyper = resolve_hyper(config.arch, **config.hyper)
+    module = SegmentationModule(arch=config.arch, hyper=hyper, learning_rate=config.learning_rate,
+                                loss=config.loss, patch_pixels=config.patch_pixels)
+    if config.pretrained_backbone is not None:
+        from binseg.network.fcn8s import load_vgg16_backbone
+
+        load_vgg16_backbone(module.model, config.pretrained_backbone)
+
+    checkpoints = out / "checkpoints"
+    last_ckpt = checkpoints / "last.ckpt"
+    trainer = L.Trainer(
+        max_epochs=config.epochs, max_time={"minutes": config.max_minutes} if config.max_minutes else None,
+        accelerator=config.accelerator, devices=config.devices, num_nodes=config.num_nodes,
+        strategy=config.strategy, logger=_loggers(out), enable_progress_bar=config.progress,
+        callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
+                                                       mode="min", save_top_k=1, save_last=True),
+                   _EpochCallback(train_set, out / "curves.png")],
+        log_every_n_steps=max(1, min(50, len(train_loader))), num_sanity_val_steps=0,
+        enable_model_summary=False)
+    try:
+        trainer.fit(module, train_loader, val_loader,
+                    ckpt_path=last_ckpt if config.resume and last_ckpt.is_file() else None)
+    except (RuntimeError, MemoryError) as error:
+        if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
+            raise
+        raise InputError(f"training ran out of memory on {preprocess.frame_size}-pixel frames with batch size "
+                         f"{config.batch_size}; lower --batch-size, --crop-size or --frame-size") from None
+    if not trainer.is_global_zero:
+        return out / "best.pt"
+
+    meta = {"training": {"train": frames.summarize_sources(train_sources),
+                         "val": frames.summarize_sources(val_sources),
+                         "val_scans": [s.key for s in val_sources],
+                         "config": config.to_json(), "epochs_run": trainer.current_epoch,
+                         "wall_minutes": round((time.time() - started) / 60, 2)}}
+    best = _export_lightning_checkpoint(checkpoints / "best.ckpt", out / "best.pt", module, hyper, preprocess, meta)
+    _export_lightning_checkpoint(last_ckpt, out / "last.pt", module, hyper, preprocess, meta)
+    from binseg.io.atomic import atomic_write_json
+
+    atomic_write_json(out / "train.json", {"preprocess": preprocess.to_json(), "arch": config.arch,
+                                           "hyper": hyper, **meta["training"], "best": str(best)})
+    return best
+
+
+def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, preprocess: PreprocessConfig,
+                                 meta: dict) -> Path:
+    """Lightning .ckpt -> binseg checkpoint (weights + everything needed to use them)."""
+    import torch
+
+    from binseg.network.build import create_model
+    from binseg.network.checkpoint import save_checkpoint
+
+    arch = module.hparams["arch"]
+    model = create_model(arch, **hyper)
+    record = torch.load(ckpt, map_location="cpu", weights_only=False)  # our own file, written just now
+    state = {k[len("model."):]: v for k, v in record["state_dict"].items() if k.startswith("model.")}
+    model.load_state_dict(state)
+    callback = next((v for k, v in record.get("callbacks", {}).items() if "ModelCheckpoint" in k), {})
+    score = callback.get("best_model_score")
+    meta = {**meta, "epoch": record.get("epoch"), "global_step": record.get("global_step"),
+            "best_val_loss": None if score is None else float(score)}
+    return save_checkpoint(target, model, arch=arch, hyper=hyper, preprocess=preprocess, meta=meta)
+
+
+def _loggers(out: Path) -> list:
+    from lightning.pytorch.loggers import CSVLogger
+
+    loggers = [CSVLogger(out, name="logs")]
+    try:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        import tensorboard  # noqa: F401  (optional; the CSV log is always there)
+
+        loggers.append(TensorBoardLogger(out, name="tensorboard"))
+    except ImportError:
+        pass
+    return loggers
+
+
+class _EpochCallback(L.pytorch.callbacks.Callback):
+    """Sets the dataset's epoch (fresh augmentation each epoch) and redraws curves.png after validation."""
+
+    def __init__(self, dataset, picture: Path):
+        self.dataset, self.picture, self.history = dataset, picture, []
+
+    def on_train_epoch_start(self, trainer, module):
+        self.dataset.epoch = trainer.current_epoch
+
+    def on_train_epoch_end(self, trainer, module):
+        # Lightning validates inside the training epoch, so both losses of this epoch are known here.
+        if not trainer.is_global_zero:
+            return
+        metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+        self.history.append({"epoch": trainer.current_epoch, **metrics})
+        write_curves(self.picture, self.history)
+
+
+def write_curves(path: Path, history: list[dict]) -> None:
+    """PNG of train/val loss and val mean IoU per epoch (atomic)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    from binseg.io.atomic import atomic_write_bytes
+
+    epochs = [h["epoch"] for h in history]
+    figure, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+    for key, label in (("train_loss_epoch", "train loss"), ("val_loss", "val loss")):
+        values = [h.get(key) for h in history]
+        if any(v is not None for v in values):
+            left.plot(epochs, [float("nan") if v is None else v for v in values], label=label)
+    left.set_xlabel("epoch"), left.set_ylabel("cross-entropy"), left.legend(), left.set_yscale("log")
+    right.plot(epochs, [h.get("val_mean_iou", float("nan")) for h in history], color="tab:green")
+    right.set_xlabel("epoch"), right.set_ylabel("val mean IoU")
+    figure.tight_layout()
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=100)
+    plt.close(figure)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def read_train_summary(out: Path) -> dict:
+    path = Path(out) / "train.json"
+    return json.loads(path.read_text()) if path.is_file() else {}

@@ -1,0 +1,66 @@
+"""The one LightningModule: model, loss, metrics, optimizer. Batches are ((B, 1, s, s) float32 frames,
+(B, s, s) int64 labels with IGNORE on padding). The patch-wise baseline trains on patches around randomly
+drawn labelled pixels of the same frames."""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+
+from binseg.evaluation.metrics import mean_iou, pixel_accuracy
+from binseg.network.build import create_model
+from binseg.network.pcnn import extract_patches
+from binseg.training.losses import get_loss
+from binseg.types import IGNORE
+
+
+class SegmentationModule(L.LightningModule):
+    """arch/hyper : the network (see binseg.network.build). learning_rate : Adam's step size.
+    loss : a key of binseg.training.losses.LOSSES. patch_pixels : pixels drawn per batch for patch-wise models."""
+
+    def __init__(self, *, arch: str, hyper: dict, learning_rate: float, loss: str = "class_mean",
+                 patch_pixels: int = 1024):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = create_model(arch, **hyper)
+        self.loss_fn = get_loss(loss)
+        self.learning_rate = learning_rate
+        self.patch_pixels = patch_pixels
+        self.register_buffer("val_confusion", torch.zeros(2, 2, dtype=torch.long), persistent=False)
+
+    def _logits_and_targets(self, frames: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if not getattr(self.model, "is_patchwise", False):
+            return self.model(frames), labels
+        batch_index, rows, cols = torch.nonzero(labels != IGNORE, as_tuple=True)
+        if len(rows) > self.patch_pixels:
+            chosen = torch.randperm(len(rows), device=rows.device)[: self.patch_pixels]
+            batch_index, rows, cols = batch_index[chosen], rows[chosen], cols[chosen]
+        patches = extract_patches(frames, batch_index, rows, cols, self.model.patch_size)
+        return self.model(patches), labels[batch_index, rows, cols]
+
+    def training_step(self, batch, batch_index):
+        logits, targets = self._logits_and_targets(*batch)
+        loss = self.loss_fn(logits, targets)
+        self.log("train_loss", loss, on_step=True, on_epoch=True, prog_bar=True, batch_size=len(batch[0]))
+        return loss
+
+    def on_validation_epoch_start(self) -> None:
+        self.val_confusion.zero_()
+
+    def validation_step(self, batch, batch_index):
+        logits, targets = self._logits_and_targets(*batch)
+        loss = self.loss_fn(logits, targets)
+        self.log("val_loss", loss, on_epoch=True, prog_bar=True, batch_size=len(batch[0]), sync_dist=True)
+        keep = targets != IGNORE
+        predicted = logits.argmax(dim=1)[keep]
+        self.val_confusion += torch.bincount(targets[keep] * 2 + predicted, minlength=4).reshape(2, 2)
+
+    def on_validation_epoch_end(self) -> None:
+        confusion = self.trainer.strategy.reduce(self.val_confusion.clone(), reduce_op="sum")
+        confusion = confusion.cpu().numpy()
+        for name, value in (("val_mean_iou", mean_iou(confusion)), ("val_pixel_accuracy", pixel_accuracy(confusion))):
+            self.log(name, float(np.nan_to_num(value)), prog_bar=name == "val_mean_iou", sync_dist=False)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)

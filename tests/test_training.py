@@ -1,0 +1,177 @@
+"""Training: data preparation and cache, augmentation invariants, losses, a short run that learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("lightning")
+
+from binseg._checks import InputError  # noqa: E402
+from binseg.config import PreprocessConfig  # noqa: E402
+from binseg.io.layout import Scan, write_dataset_info, write_scan  # noqa: E402
+from binseg.synthetic import make_toy_scene  # noqa: E402
+from binseg.training import dataset as frames  # noqa: E402
+from binseg.training.losses import class_mean_cross_entropy, get_loss, pixel_cross_entropy  # noqa: E402
+from binseg.types import IGNORE  # noqa: E402
+
+torch.set_num_threads(2)
+#: 60 x 60 mm bins at 1 mm: every scan fits a 64-pixel frame.
+PREPROCESS = PreprocessConfig(frame_size=64, pixel_size_rule="fixed")
+
+
+def write_toy_dataset(folder, count, *, seed=0, labels=True):
+    write_dataset_info(folder, {"name": folder.name, "source": "sim"})
+    for index in range(count):
+        cloud = make_toy_scene(seed=seed + index, bin_size=(0.06, 0.06), wall_height=0.02, wall_thickness=0.003,
+                               num_parts=3, part_size=(0.016, 0.01), dropout=0.1)
+        write_scan(folder, index, Scan(points=cloud.points, labels=cloud.labels if labels else None,
+                                       meta={"label_source": "sim"}))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def toy_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    return write_toy_dataset(root / "train", 30), write_toy_dataset(root / "test", 6, seed=1000)
+
+
+def test_cache_is_keyed_by_scan_and_config(toy_data, tmp_path):
+    sources = frames.list_scan_sources([toy_data[1]])
+    assert [s.key for s in sources][:2] == ["test/000000", "test/000001"]
+    first = frames.prepare_frames(sources[:2], PREPROCESS, tmp_path, progress=False)
+    again = frames.prepare_frames(sources[:2], PREPROCESS, tmp_path, progress=False)
+    assert first == again and len(set(first)) == 2
+    other = frames.prepare_frames(sources[:1], PreprocessConfig(frame_size=64, fill_kernel=7,
+                                                                pixel_size_rule="fixed"), tmp_path, progress=False)
+    assert other[0] not in first
+    from binseg.pipeline import preprocess
+    from binseg.io.layout import read_scan
+    from binseg.types import PointCloud
+
+    scan = read_scan(toy_data[1] / "scans" / "000000")
+    expected = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), PREPROCESS)
+    with np.load(first[0]) as archive:
+        assert np.array_equal(archive["frame"], expected.network_input)
+        assert np.array_equal(archive["labels"], expected.frame_labels)
+
+
+def test_split_is_seeded_and_honours_a_split_file(toy_data, tmp_path):
+    sources = frames.list_scan_sources([toy_data[0]])
+    train, val = frames.split_sources(sources, val_fraction=0.1, seed=3)
+    assert len(val) == 3 and len(train) == 27
+    assert [s.key for s in frames.split_sources(sources, val_fraction=0.1, seed=3)[1]] == [s.key for s in val]
+    (tmp_path / "val.txt").write_text("train/000004\n000007\n")
+    train, val = frames.split_sources(sources, split_file=tmp_path / "val.txt")
+    assert [s.key for s in val] == ["train/000004", "train/000007"]
+    with pytest.raises(InputError, match="must name some but not all"):
+        (tmp_path / "none.txt").write_text("nothing\n")
+        frames.split_sources(sources, split_file=tmp_path / "none.txt")
+    with pytest.raises(InputError, match="at least 2 scans"):
+        frames.split_sources(sources[:1])
+    with pytest.raises(InputError, match="validation fraction must be between 0 and 1"):
+        frames.split_sources(sources, val_fraction=1.5)
+
+
+def test_augmentation_keeps_padding_and_label_values():
+    rng = np.random.default_rng(0)
+    frame = np.zeros((32, 32), np.float32)
+    labels = np.full((32, 32), IGNORE, np.uint8)
+    is_grid = np.zeros((32, 32), bool)
+    is_grid[8:24, 4:28] = True
+    frame[is_grid] = rng.normal(size=is_grid.sum())
+    labels[is_grid] = rng.integers(0, 2, is_grid.sum())
+    for seed in range(5):
+        out, out_labels = frames.augment_frame(frame, labels, is_grid, np.random.default_rng(seed),
+                                               frames.Augmentation(noise_std=0.1, dropout=0.1))
+        assert out.shape == (32, 32) and out.dtype == np.float32
+        assert set(np.unique(out_labels)) <= {0, 1, IGNORE}
+        assert np.all(out[out_labels == IGNORE] == 0)  # padding stays the standardized zero
+    identity, same = frames.augment_frame(frame, labels, is_grid, rng, frames.NO_AUGMENTATION)
+    assert np.array_equal(identity, frame) and np.array_equal(same, labels)
+    crop, crop_labels = frames.random_crop(frame, labels, 16, np.random.default_rng(1))
+    assert crop.shape == (16, 16) and (crop_labels != IGNORE).any()
+
+
+def test_losses():
+    logits = torch.tensor([[2.0, 0.0], [0.0, 2.0], [0.0, 0.0], [5.0, -5.0]])
+    target = torch.tensor([0, 1, 1, IGNORE])
+    per_pixel = torch.nn.functional.cross_entropy(logits[:3], target[:3], reduction="none")
+    # class mean: background's mean (one pixel) and workpiece's mean (two pixels), averaged
+    expected = (per_pixel[0] + (per_pixel[1] + per_pixel[2]) / 2) / 2
+    assert torch.isclose(class_mean_cross_entropy(logits, target), expected)
+    assert torch.isclose(pixel_cross_entropy(logits, target), per_pixel.mean())
+    only_ignore = torch.full((4,), IGNORE)
+    assert class_mean_cross_entropy(logits, only_ignore) == 0
+    assert pixel_cross_entropy(logits, only_ignore) == 0
+    with pytest.raises(InputError, match="unknown loss 'dice'; choose from: class_mean, pixel"):
+        get_loss("dice")
+
+
+def test_bad_training_input(toy_data, tmp_path):
+    from binseg.training import train
+
+    with pytest.raises(InputError, match="unknown training option 'epoch'"):
+        train(data=[toy_data[0]], out=tmp_path, epoch=3)
+    with pytest.raises(InputError, match="unknown arch 'unet3'"):
+        train(data=[toy_data[0]], out=tmp_path, arch="unet3", preprocess=PREPROCESS, cache_dir=tmp_path / "c",
+              progress=False)
+    with pytest.raises(FileNotFoundError):
+        train(data=[tmp_path / "missing"], out=tmp_path)
+    empty = tmp_path / "empty"
+    write_dataset_info(empty, {"name": "empty"})
+    with pytest.raises(InputError, match="holds no complete scan"):
+        train(data=[empty], out=tmp_path)
+    unlabelled = write_toy_dataset(tmp_path / "unlabelled", 2, labels=False)
+    with pytest.raises(InputError, match="has no labels"):
+        train(data=[unlabelled], out=tmp_path / "run", preprocess=PREPROCESS, cache_dir=tmp_path / "c",
+              progress=False)
+    with pytest.raises(InputError, match="pretrained backbone is a VGG16 for arch fcn8s"):
+        train(data=[toy_data[0]], out=tmp_path, pretrained_backbone=tmp_path / "vgg.pth")
+    with pytest.raises(InputError, match="crop size 96 must not exceed the frame size 64"):
+        train(data=[toy_data[0]], out=tmp_path, preprocess=PREPROCESS, crop_size=96)
+    assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_short_training_run_beats_a_constant_predictor(toy_data, tmp_path):
+    from binseg.evaluation.metrics import confusion_matrix, mean_iou
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.network.predict import predict_mask
+    from binseg.training import train
+
+    best = train(data=[toy_data[0]], out=tmp_path / "run", preprocess=PREPROCESS, arch="unet",
+                 hyper={"base_channels": 8, "levels": 3}, epochs=12, batch_size=6, learning_rate=3e-3,
+                 cache_dir=tmp_path / "cache", progress=False)
+    assert best == tmp_path / "run" / "best.pt"
+    for name in ("best.pt", "last.pt", "curves.png", "train.json", "checkpoints/last.ckpt"):
+        assert (tmp_path / "run" / name).is_file(), name
+    loaded = load_checkpoint(best)
+    assert loaded.preprocess == PREPROCESS and loaded.meta["training"]["train"]["num_scans"] == 27
+    assert loaded.meta["best_val_loss"] < 0.69  # below the loss of a 50/50 guess, ln 2
+    test_frames = frames.prepare_frames(frames.list_scan_sources([toy_data[1]]), PREPROCESS,
+                                        tmp_path / "cache", progress=False)
+    confusion, constant = np.zeros((2, 2), np.int64), np.zeros((2, 2), np.int64)
+    for path in test_frames:
+        with np.load(path) as archive:
+            frame, labels = archive["frame"], archive["labels"]
+        confusion += confusion_matrix(predict_mask(loaded.model, frame), labels)
+        constant += confusion_matrix(np.zeros_like(labels, bool), labels)  # the majority class, background
+    assert mean_iou(confusion) > mean_iou(constant) + 0.2
+    assert mean_iou(confusion) > 0.75
+
+    # resuming continues from last.ckpt for the extra epochs only
+    train(data=[toy_data[0]], out=tmp_path / "run", preprocess=PREPROCESS, arch="unet",
+          hyper={"base_channels": 8, "levels": 3}, epochs=13, batch_size=6, learning_rate=3e-3,
+          cache_dir=tmp_path / "cache", progress=False, resume=True)
+    assert load_checkpoint(tmp_path / "run" / "last.pt").meta["epoch"] == 12
+
+
+def test_patchwise_baseline_trains(toy_data, tmp_path):
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.training import train
+
+    best = train(data=[toy_data[1]], out=tmp_path / "pcnn", preprocess=PREPROCESS, arch="pcnn",
+                 hyper={"patch_size": 9, "channels": 4}, epochs=2, batch_size=3, learning_rate=1e-3,
+                 patch_pixels=256, cache_dir=tmp_path / "cache", progress=False, augment=False)
+    assert load_checkpoint(best, arch="pcnn").hyper["patch_size"] == 9
