@@ -17,6 +17,8 @@ COMMAND_MODULES = (
     "binseg.commands",
     "binseg.autolabel.command",
     "binseg.simulation.command",
+    "binseg.training.command",
+    "binseg.evaluation.command",
 )
 
 
