@@ -34,6 +34,9 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--pixel-size", default=None, metavar="MM|auto",
                        help=f"resolution factor r in millimetres (default {defaults.pixel_size * 1000:g}, with the "
                             "paper's 2r rule), or 'auto' for the smallest listed size that fits the frame")
+    group.add_argument("--pixel-size-rule", choices=("paper", "auto", "fixed"), default=None,
+                       help="paper: r or 2r when both sides exceed the frame; auto: smallest listed size >= r "
+                            "that fits; fixed: r, crop the rest (default paper)")
     group.add_argument("--frame-size", type=int, default=None, help=f"network frame side, multiple of 32 (default {defaults.frame_size})")
     group.add_argument("--fill-kernel", type=int, default=None, help=f"k of blur-k hole filling (default {defaults.fill_kernel})")
     group.add_argument("--roi", type=float, nargs=4, metavar=("XMIN", "XMAX", "YMIN", "YMAX"), default=None,
@@ -55,6 +58,8 @@ def preprocess_config_from_args(args, base=None):
                 changes["pixel_size"] = float(args.pixel_size) / 1000
             except ValueError:
                 raise InputError(f"--pixel-size must be millimetres or 'auto', got {args.pixel_size!r}")
+    if getattr(args, "pixel_size_rule", None) is not None:
+        changes["pixel_size_rule"] = args.pixel_size_rule
     if args.frame_size is not None:
         changes["frame_size"] = args.frame_size
     if args.fill_kernel is not None:

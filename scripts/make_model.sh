@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Reproduces the shipped default model (src/binseg/models/default.pt) from scratch: simulate the training,
+# test and held-out sets, train, evaluate. Every step resumes where it stopped. See docs/MODEL.md.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+BINSEG=${BINSEG:-.venv/bin/binseg}
+DATA=${DATA:-data/model}
+WORKERS=${WORKERS:-2}
+SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
+STEP=${1:-all}              # data | train | evaluate | all
+
+simulate() {  # name bin workpiece seed scans
+  "$BINSEG" simulate --out "$DATA/$1" --bin "$2" --workpiece "$3" --seed "$4" --scans "$5" \
+    --noise phoxi --workers "$WORKERS" --no-pictures
+}
+
+# Training: six bins, ten workpieces (random shapes among them), phoxi-like sensor noise.
+TRAIN=(
+  "paper_small plate_holes" "paper_large l_bracket" "euro_quarter washer" "euro_eighth channel"
+  "lattice_box z_bracket" "dented_quarter slotted_plate" "paper_small flange" "euro_quarter mounting_plate"
+  "paper_large gear_shaft" "euro_eighth random" "lattice_box random" "paper_small random"
+  "euro_quarter l_bracket" "dented_quarter plate_holes" "paper_large washer" "euro_eighth z_bracket"
+)
+# Held out: the same bins and parts with other seeds; and parts and bins never seen in training.
+TEST=("paper_small plate_holes" "paper_large l_bracket" "euro_quarter washer" "euro_eighth channel"
+      "lattice_box random" "dented_quarter slotted_plate")
+UNSEEN=("flat_tub gusset" "holed_quarter t_plate" "euro_quarter ring_screw" "flat_tub random")
+
+if [[ $STEP == data || $STEP == all ]]; then
+  for i in "${!TRAIN[@]}"; do set -- ${TRAIN[$i]}; simulate "train/$i-$1-$2" "$1" "$2" $((100 + i)) "$SCANS"; done
+  for i in "${!TEST[@]}"; do set -- ${TEST[$i]}; simulate "test/$i-$1-$2" "$1" "$2" $((900 + i)) 10; done
+  for i in "${!UNSEEN[@]}"; do set -- ${UNSEEN[$i]}; simulate "unseen/$i-$1-$2" "$1" "$2" $((950 + i)) 10; done
+fi
+
+if [[ $STEP == train || $STEP == all ]]; then
+  "$BINSEG" train "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
+    --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
+    --epochs "${EPOCHS:-40}" --batch-size 8 --lr 2e-3 --seed 0
+  mkdir -p src/binseg/models
+  cp "$DATA/run/best.pt" src/binseg/models/default.pt
+fi
+
+if [[ $STEP == evaluate || $STEP == all ]]; then
+  for set in test unseen; do
+    "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_$set"
+  done
+  if [ -d ../shared/real/phoxi ]; then
+    "$BINSEG" evaluate --model src/binseg/models/default.pt --data ../shared/real/phoxi --out "$DATA/eval_phoxi"
+  fi
+fi
