@@ -35,7 +35,7 @@ fi
 if [[ $STEP == train || $STEP == all ]]; then
   "$BINSEG" train "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
     --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
-    --epochs "${EPOCHS:-40}" --batch-size 8 --lr 2e-3 --seed 0
+    --epochs "${EPOCHS:-60}" --max-minutes "${MINUTES:-35}" --batch-size 8 --lr 2e-3 --seed 0
   mkdir -p src/binseg/models
   cp "$DATA/run/best.pt" src/binseg/models/default.pt
 fi
