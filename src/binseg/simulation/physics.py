@@ -22,6 +22,12 @@ SETTLE_SPEED = 0.05
 #: Steps between two settle checks, and the most steps one batch may take (2.5 s of simulated time).
 CHECK_EVERY = 20
 MAX_SETTLE_STEPS = 600
+#: Contact error reduction: pybullet's default leaves a resting part 1-2 mm inside the floor, which matters
+#: for 1.5 mm sheet metal; 0.8 corrects penetration within a few steps.
+CONTACT_ERP = 0.8
+#: Collision margin of the parts' convex hulls, metres. Bullet's default (about 1 mm) pads every hull, so
+#: a plate would float 1 mm above the floor; the margin is added outside the hull.
+PART_MARGIN = 0.0002
 #: Parts released together; they start on non-overlapping spots above the pile.
 BATCH_SIZE = 10
 
@@ -49,7 +55,8 @@ class DropPhysics:
         p.resetSimulation(physicsClientId=self.client)
         p.setGravity(0, 0, -9.81, physicsClientId=self.client)
         p.setPhysicsEngineParameter(fixedTimeStep=time_step, numSolverIterations=solver_iterations,
-                                    deterministicOverlappingPairs=1, physicsClientId=self.client)
+                                    deterministicOverlappingPairs=1, erp=CONTACT_ERP, contactERP=CONTACT_ERP,
+                                    frictionERP=0.2, physicsClientId=self.client)
         self._add_bin()
         self.bodies: list[int] = []
         self.parts: list[Workpiece] = []
@@ -145,7 +152,7 @@ class DropPhysics:
                 body = self._create_body(part, spot, quaternion)
                 for link in range(-1, p.getNumJoints(body, physicsClientId=c)):
                     p.changeDynamics(body, link, lateralFriction=0.5, restitution=0.05, linearDamping=0.04,
-                                     angularDamping=0.1, physicsClientId=c)
+                                     angularDamping=0.1, collisionMargin=PART_MARGIN, physicsClientId=c)
                 self.bodies.append(body)
                 self.parts.append(part)
             self.settle()

@@ -71,6 +71,30 @@ def _finish(name: str, mesh, pieces=None, params=None, density: float = STEEL_DE
                      params=dict(params or {}))
 
 
+def workpiece_from_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, *, convex_pieces=None,
+                        density: float = STEEL_DENSITY) -> Workpiece:
+    """A Workpiece from a triangle mesh in metres (any frame; it is re-centred on its centre of mass).
+
+    vertices : (V, 3) float, metres; faces : (F, 3) int. convex_pieces : optional list of (K, 3) vertex
+    arrays in the same frame for the collision shape (default: the convex hull of the mesh).
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> box = trimesh.creation.box(extents=(0.1, 0.08, 0.01))
+    >>> part = workpiece_from_mesh("plate", box.vertices, box.faces)
+    >>> part.extents.round(3).tolist(), round(part.mass, 3)
+    ([0.1, 0.08, 0.01], 0.628)
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
+    if len(mesh.faces) == 0:
+        raise InputError(f"workpiece {name} must have triangles, got none")
+    pieces = None if convex_pieces is None else [np.asarray(v, np.float64) for v in convex_pieces]
+    return _finish(name, mesh, pieces, {}, density=density)
+
+
 # --- 2D outlines --------------------------------------------------------------------------------------
 
 def _plate(outline, thickness: float):

@@ -1,0 +1,324 @@
+"""Simulator: physics sanity, exact sensor geometry, labels vs instances vs poses, dataset determinism and
+resume, bad input, CLI. Small bins, few parts, 32-96 pixel images."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("open3d")
+trimesh = pytest.importorskip("trimesh")
+
+from binseg._checks import InputError  # noqa: E402
+from binseg.cli import main  # noqa: E402
+from binseg.io import layout  # noqa: E402
+from binseg.simulation import list_bins, list_workpieces, simulate_dataset, simulate_scene  # noqa: E402
+from binseg.simulation.bins import builtin_bin, load_bin  # noqa: E402
+from binseg.simulation.dataset import parse_shard  # noqa: E402
+from binseg.simulation.noise import NoiseModel  # noqa: E402
+from binseg.simulation.physics import DropPhysics  # noqa: E402
+from binseg.simulation.scene import camera_for_bin, fill_counts, render_scan  # noqa: E402
+from binseg.simulation.workpieces import builtin_workpiece, load_workpiece, random_workpiece, workpiece_from_mesh  # noqa: E402
+from binseg.types import IGNORE, WORKPIECE  # noqa: E402
+
+IDEAL = NoiseModel()
+
+
+def _plate(extents=(0.1, 0.08, 0.01)):
+    box = trimesh.creation.box(extents=extents)
+    return workpiece_from_mesh("plate", box.vertices, box.faces)
+
+
+def _pose(x=0.0, y=0.0, z=0.005):
+    pose = np.eye(4)
+    pose[:3, 3] = [x, y, z]
+    return pose
+
+
+# --- models -------------------------------------------------------------------------------------------
+
+def test_builtins_are_listed_and_build():
+    assert len(list_bins()) >= 7 and {"paper_small", "paper_large", "lattice_box"} <= set(list_bins())
+    names = [n for n in list_workpieces() if n != "random"]
+    assert len(names) == 12
+    for name in names:
+        part = builtin_workpiece(name)
+        assert np.abs(part.vertices.mean(axis=0)).max() < part.radius  # centred near the centre of mass
+        assert 0.0015 <= part.extents.min() and part.extents.max() <= 0.2 and part.mass > 0
+    for name in list_bins():
+        model = builtin_bin(name)
+        assert model.vertices[:, 2].max() == pytest.approx(model.inner_size[2], abs=1e-9)
+
+
+def test_random_shapes_cover_every_kind():
+    rng = np.random.default_rng(0)
+    for kind in ("box", "cylinder", "ring", "bent_plate", "blob"):
+        part = random_workpiece(rng, kind)
+        assert part.name == f"random:{kind}" and 0.0015 <= part.extents.min() and part.extents.max() <= 0.21
+    with pytest.raises(InputError, match="random shape kind must be one of"):
+        random_workpiece(rng, "torus")
+
+
+def test_fill_counts_rise_and_end_full():
+    counts = fill_counts(40, 4, np.random.default_rng(3))
+    assert counts == sorted(counts) and counts[-1] == 40 and counts[0] >= 1
+    assert fill_counts(0, 3, np.random.default_rng(3)) == [0, 0, 0]
+
+
+# --- physics --------------------------------------------------------------------------------------------
+
+def test_dropped_parts_end_inside_the_bin_and_settle():
+    bin_model = builtin_bin("euro_eighth")
+    part = builtin_workpiece("l_bracket")
+    with DropPhysics(bin_model) as physics:
+        physics.drop([part] * 6, np.random.default_rng(5))
+        assert len(physics.poses()) == 6
+        assert physics.max_speed() < 0.05
+        half = np.asarray(bin_model.inner_size[:2]) / 2
+        for pose in physics.poses():
+            corners = part.vertices @ pose[:3, :3].T + pose[:3, 3]
+            assert (np.abs(corners[:, :2]) <= half + 1e-3).all()
+            assert corners[:, 2].min() >= -2e-3  # resting on (not through) the floor top at z = 0
+
+
+def test_single_plate_depth_and_mask_by_hand():
+    """One 100 x 80 x 10 mm plate dropped on the floor: it lies flat, its pixels see z = 10 mm exactly, and the
+    mask is the set of pixels whose ray meets the plate's top rectangle (computed here with the pose)."""
+    bin_model = builtin_bin("euro_eighth")
+    plate = _plate()
+    with DropPhysics(bin_model) as physics:
+        physics.drop([plate], np.random.default_rng(1))
+        (pose,) = physics.poses()
+    assert abs(pose[2, 2]) == pytest.approx(1.0, abs=1e-3)        # lies on its large face
+    assert pose[2, 3] == pytest.approx(0.005, abs=1e-3)
+    camera = camera_for_bin(bin_model, resolution=64)
+    arrays = render_scan(bin_model, [plate], [pose], camera, IDEAL, np.random.default_rng(0))
+    # by hand: pixel (row, col) looks along ((col - cx) / f, -(row - cy) / f, -1) from the camera centre
+    k = camera.intrinsics
+    cam_z = camera.T_world_from_cam[2, 3]
+    assert cam_z == pytest.approx(2.4 + bin_model.ground_z)
+    top_z = pose[2, 3] + 0.005
+    col, row = np.meshgrid(np.arange(64), np.arange(64))
+    x = (col - k.cx) / k.fx * (cam_z - top_z)
+    y = -(row - k.cy) / k.fy * (cam_z - top_z)
+    local = (np.stack([x, y, np.full_like(x, top_z)], -1) - pose[:3, 3]) @ pose[:3, :3]
+    expected = (np.abs(local[..., 0]) < 0.05) & (np.abs(local[..., 1]) < 0.04)
+    mask = arrays["labels"] == WORKPIECE
+    assert expected.sum() > 20
+    assert (mask != expected).sum() <= 2  # at most rounding on an edge pixel
+    np.testing.assert_allclose(arrays["points"][mask][:, 2], top_z, atol=1e-5)
+    np.testing.assert_allclose(arrays["depth"][mask], cam_z - top_z, atol=1e-5)
+    assert (arrays["instances"][mask] == 1).all() and (arrays["semantic"][mask] == 3).all()
+
+
+# --- labels, instances and poses of a full scene -------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_scene():
+    return simulate_scene(bin="euro_eighth", workpiece="ring_screw", num_parts=5, noise="ideal", seed=3,
+                          resolution=96, scans_per_scene=2)
+
+
+def test_labels_agree_with_instances_and_semantics(small_scene):
+    for scan in small_scene:
+        valid = np.isfinite(scan.points).all(axis=-1)
+        assert ((scan.labels == WORKPIECE) == ((scan.instances > 0) & valid)).all()
+        assert ((scan.semantic == 3) == (scan.instances > 0)).all()
+        assert (scan.labels[~valid] == IGNORE).all()
+        assert scan.instances.max() <= scan.meta["num_parts"]
+    assert small_scene[-1].meta["num_parts"] == 5
+
+
+def test_gt_poses_reproject_onto_their_own_pixels(small_scene):
+    part = builtin_workpiece("ring_screw")
+    scan = small_scene[-1]
+    low, high = part.vertices.min(axis=0) - 1e-3, part.vertices.max(axis=0) + 1e-3
+    for record in scan.meta["parts"]:
+        pose = np.asarray(record["T_world_from_part"])
+        pixels = scan.instances == record["instance"]
+        if not pixels.any():
+            continue  # buried under other parts
+        local = (scan.points[pixels].astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
+        assert ((local >= low) & (local <= high)).all()
+
+
+def test_scan_meta_records_the_scene(small_scene):
+    meta = small_scene[0].meta
+    assert meta["label_source"] == "sim" and meta["noise"]["name"] == "ideal"
+    assert set(meta["camera"]["intrinsics"]) >= {"fx", "fy", "cx", "cy", "width", "height"}
+    assert np.asarray(meta["camera"]["T_world_from_cam"]).shape == (4, 4)
+    assert meta["bin"]["name"] == "euro_eighth" and meta["workpiece"]["name"] == "ring_screw"
+    assert 0 < meta["fill_level"] <= 1 and "binseg_version" in meta
+
+
+def test_empty_bin_scan_matches_filled_geometry():
+    from binseg.simulation import simulate_empty_scan
+
+    empty = simulate_empty_scan(bin="euro_eighth", noise="ideal", resolution=32)
+    filled = simulate_scene(bin="euro_eighth", workpiece="washer", num_parts=2, noise="ideal", resolution=32,
+                            scans_per_scene=1)[0]
+    assert empty.meta["num_parts"] == 0 and (empty.labels != WORKPIECE).all()
+    background = filled.instances == 0
+    np.testing.assert_allclose(empty.points[background], filled.points[background], atol=1e-6)
+
+
+# --- dataset: determinism, resume, shards -------------------------------------------------------------
+
+OPTIONS = dict(num_scans=3, bin="euro_eighth", workpiece="washer", noise="phoxi", seed=7, resolution=32,
+               scans_per_scene=2, num_parts=3, progress=False)
+
+
+def _files(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_dataset_is_deterministic_and_readable(tmp_path):
+    first = simulate_dataset(tmp_path / "a", **OPTIONS)
+    second = simulate_dataset(tmp_path / "b", **OPTIONS)
+    files_a, files_b = _files(first), _files(second)
+    assert set(files_a) == set(files_b)
+    differing = [name for name in files_a if files_a[name] != files_b[name]]
+    assert differing == [layout.dataset_json_path(first).relative_to(first)]  # only the "name" field
+    scans = layout.read_dataset_scans(first)
+    assert [s.name for s in scans] == ["000000", "000001", "000002"]
+    assert scans[0].points.shape == (32, 32, 3) and scans[0].points.dtype == np.float32
+    assert scans[2].meta["scene"] == 1 and scans[2].meta["scan_in_scene"] == 0
+    info = layout.read_dataset_info(first)
+    assert info["source"] == "sim" and info["simulation"]["noise"]["name"] == "phoxi"
+
+
+def test_resume_redoes_only_incomplete_scans(tmp_path):
+    out = simulate_dataset(tmp_path / "d", **OPTIONS)
+    before = _files(out)
+    kept = layout.scan_json_path(layout.scan_dir(out, 0))
+    stamp = kept.stat().st_mtime_ns
+    layout.scan_json_path(layout.scan_dir(out, 1)).unlink()   # scan 1 interrupted before its marker
+    assert len(layout.list_scan_dirs(out)) == 2
+    simulate_dataset(out, **OPTIONS)
+    assert _files(out) == before
+    assert kept.stat().st_mtime_ns == stamp
+
+
+def test_shards_are_disjoint_and_merge_to_the_whole(tmp_path):
+    whole = _files(simulate_dataset(tmp_path / "whole", **OPTIONS))
+    merged = {}
+    for index in range(2):
+        part = _files(simulate_dataset(tmp_path / f"shard{index}", shard=f"{index}/2", **OPTIONS))
+        scans = {k: v for k, v in part.items() if k.parts[0] == "scans"}
+        assert not set(scans) & set(merged)
+        merged.update(scans)
+    assert merged == {k: v for k, v in whole.items() if k.parts[0] == "scans"}
+
+
+# --- bad input -----------------------------------------------------------------------------------------
+
+def test_unknown_names_list_the_choices():
+    with pytest.raises(InputError, match="unknown bin 'crate'; choose from: .*euro_quarter"):
+        simulate_scene(bin="crate", resolution=16)
+    with pytest.raises(InputError, match="unknown workpiece 'sprocket'; choose from: .*washer"):
+        simulate_scene(workpiece="sprocket", resolution=16)
+    with pytest.raises(InputError, match="unknown noise model 'kinect'; choose from: ideal"):
+        simulate_scene(noise="kinect", resolution=16)
+
+
+def test_bad_cad_files_are_refused_clearly(tmp_path):
+    empty = tmp_path / "empty.stl"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match="empty.stl"):
+        load_workpiece(empty)
+    garbage = tmp_path / "notes.obj"
+    garbage.write_text("this is not a mesh\n")
+    with pytest.raises(InputError, match="notes.obj"):
+        load_workpiece(garbage)
+    text_file = tmp_path / "part.txt"
+    text_file.write_text("x")
+    with pytest.raises(InputError, match="must be a mesh"):
+        load_workpiece(text_file)
+    with pytest.raises(FileNotFoundError):
+        load_workpiece(tmp_path / "missing.stl")
+    big = tmp_path / "plate_mm.stl"
+    trimesh.creation.box(extents=(120, 80, 4)).export(big)
+    with pytest.raises(InputError, match=r"read as 120 m across in m.*try --units .*mm"):
+        load_workpiece(big, units="m")
+    assert load_workpiece(big, units="mm").extents.max() == pytest.approx(0.12)
+
+
+def test_part_larger_than_bin_is_refused(tmp_path):
+    big = tmp_path / "beam.stl"
+    trimesh.creation.box(extents=(600, 400, 20)).export(big)
+    with pytest.raises(InputError, match="must fit into bin euro_eighth"):
+        simulate_scene(bin="euro_eighth", workpiece=str(big), resolution=16)
+
+
+def test_bad_numbers_and_shards():
+    with pytest.raises(InputError, match="resolution must be"):
+        simulate_scene(resolution=3)
+    with pytest.raises(InputError, match="scans per scene must be"):
+        simulate_scene(scans_per_scene=0)
+    with pytest.raises(InputError, match="number of parts must be"):
+        simulate_scene(num_parts=-1)
+    assert parse_shard("2/3") == (2, 3)
+    for text in ("3/3", "a/b", "1"):
+        with pytest.raises(InputError, match="shard must be I/N"):
+            parse_shard(text)
+    with pytest.raises(InputError, match="number of scans must be"):
+        simulate_dataset("/nonexistent/never", num_scans=0)
+    with pytest.raises(InputError, match="workers must be"):
+        simulate_dataset("/nonexistent/never", num_scans=1, workers=0)
+
+
+def test_output_folder_with_other_files_is_not_touched(tmp_path, capsys):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "model.ckpt").write_bytes(b"weights")
+    argv = ["simulate", "--out", str(other), "--scans", "1", "--resolution", "16", "--bin", "euro_eighth"]
+    assert main(argv) == 2
+    assert "holds other files (model.ckpt)" in capsys.readouterr().err
+    assert sorted(p.name for p in other.iterdir()) == ["model.ckpt"]
+    real = tmp_path / "real"
+    layout.write_dataset_info(real, {"source": "real"})
+    assert main(["simulate", "--out", str(real), "--scans", "1", "--resolution", "16"]) == 2
+    assert "holds another dataset" in capsys.readouterr().err
+    simulate_dataset(tmp_path / "sim", **OPTIONS)
+    changed = dict(OPTIONS, workpiece="gusset")
+    with pytest.raises(InputError, match="made with other settings .*workpiece: 'washer' there, 'gusset' now"):
+        simulate_dataset(tmp_path / "sim", **changed)
+
+
+# --- CLI ---------------------------------------------------------------------------------------------------
+
+def test_cli_list_simulate_and_preview(tmp_path, capsys):
+    assert main(["simulate", "--list"]) == 0
+    text = capsys.readouterr().out
+    assert "lattice_box" in text and "ring_screw" in text and "random" in text and "phoxi" in text
+    out = tmp_path / "data"
+    assert main(["simulate", "--out", str(out), "--scans", "2", "--bin", "euro_eighth", "--workpiece", "random",
+                 "--parts", "3", "--resolution", "32", "--scans-per-scene", "2"]) == 0
+    assert len(layout.list_scan_dirs(out)) == 2
+    assert (layout.scan_dir(out, 0) / "depth.png").is_file()
+    meta = json.loads(layout.scan_json_path(layout.scan_dir(out, 1)).read_text())
+    assert meta["workpiece"]["name"] == "random" and meta["parts"][0]["workpiece"].startswith("random:")
+    sheet = tmp_path / "sheet.png"
+    assert main(["preview", str(out), "--out", str(sheet)]) == 0 and sheet.stat().st_size > 0
+    assert main(["simulate", "--out", str(out)]) == 2
+    assert main(["preview", str(tmp_path / "nothing"), "--out", str(sheet)]) == 2
+
+
+# --- users' CAD from ../shared --------------------------------------------------------------------------
+
+def test_user_bins_and_parts_from_shared(shared_dir):
+    bins = shared_dir / "cad" / "bins"
+    klt = load_bin(bins / "klt3147.stl")
+    assert 0.2 < klt.inner_size[0] < 0.297 and 0.12 < klt.inner_size[1] < 0.197 and 0.1 < klt.inner_size[2] < 0.147
+    sd = load_bin(bins / "sdmaskrcnn_bin.obj")
+    assert sd.inner_size[0] > sd.inner_size[1] > sd.inner_size[2]
+    part = load_workpiece(shared_dir / "cad" / "parts" / "sensor_mount.stl", units="mm")
+    assert sorted(part.extents.round(3)) == pytest.approx([0.018, 0.114, 0.116], abs=0.002)
+    with pytest.raises(InputError, match="try --units"):
+        load_workpiece(shared_dir / "cad" / "parts" / "octagonal_pocket.stl", units="mm")
+    scans = simulate_scene(bin=bins / "materialbox.stl", workpiece=shared_dir / "cad" / "parts" / "hexnut_TN06_0.obj",
+                           num_parts=4, noise="ideal", resolution=48, scans_per_scene=1)
+    assert scans[0].meta["num_parts"] == 4 and (scans[0].labels == WORKPIECE).any()
