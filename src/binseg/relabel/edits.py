@@ -1,0 +1,152 @@
+"""Label corrections as pure functions: (rows, cols) uint8 label map + an edit -> a new label map, and
+the corrected map -> the scan's point labels. The web page sends its edit log; app.py replays it here.
+
+Label maps are on the scan's Grid (row 0 = lowest y), values BACKGROUND / WORKPIECE / IGNORE; IGNORE cells
+(nothing known there) are never edited. Rows and cols are integer cell indices.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.types import BACKGROUND, IGNORE, WORKPIECE
+
+TOOLS = ("rectangle", "brush")
+#: Largest brush radius, cells; and most points in one brush stroke (a guard against a runaway page).
+MAX_BRUSH_RADIUS = 100
+MAX_STROKE_POINTS = 100_000
+
+
+def _check_map(cells: np.ndarray) -> np.ndarray:
+    cells = np.asarray(cells)
+    if cells.ndim != 2 or cells.dtype != np.uint8:
+        raise InputError(f"label map must be a (rows, cols) uint8 array, got {cells.dtype} {cells.shape}")
+    return cells
+
+
+def _check_label(label) -> int:
+    if isinstance(label, bool) or label not in (BACKGROUND, WORKPIECE):
+        raise InputError(f"label must be {BACKGROUND} (background) or {WORKPIECE} (workpiece), got {label!r}")
+    return int(label)
+
+
+def apply_rectangle(cells: np.ndarray, *, rows: tuple[int, int], cols: tuple[int, int], label: int) -> np.ndarray:
+    """Turn the cells of the other class inside a rectangle into `label` (corners inclusive, in any order,
+    clipped to the map). The paper's operation is label=BACKGROUND: workpiece pixels become background.
+
+    >>> cells = np.array([[1, 1, 0], [1, 255, 1]], np.uint8)
+    >>> apply_rectangle(cells, rows=(1, 0), cols=(0, 1), label=0).tolist()
+    [[0, 0, 0], [0, 255, 1]]
+    """
+    cells, label = _check_map(cells), _check_label(label)
+    (row0, row1), (col0, col1) = sorted(int(v) for v in rows), sorted(int(v) for v in cols)
+    out = cells.copy()
+    window = out[max(row0, 0):max(row1 + 1, 0), max(col0, 0):max(col1 + 1, 0)]
+    window[window == (WORKPIECE if label == BACKGROUND else BACKGROUND)] = label
+    return out
+
+
+def brush_footprint(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row offsets, col offsets) of the cells within radius of a centre cell: d_row^2 + d_col^2 <= r^2.
+
+    >>> [len(v) for v in brush_footprint(1)]
+    [5, 5]
+    """
+    d_row, d_col = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    inside = d_row ** 2 + d_col ** 2 <= radius ** 2
+    return d_row[inside], d_col[inside]
+
+
+def apply_brush(cells: np.ndarray, *, points: np.ndarray, radius: int, label: int) -> np.ndarray:
+    """Paint `label` on the disks of the given radius (cells) around each stroke point (row, col).
+
+    points : (K, 2) int — cell indices; the page sends every cell its stroke passes through.
+    IGNORE cells stay IGNORE; disks are clipped to the map.
+
+    >>> apply_brush(np.zeros((3, 4), np.uint8), points=np.array([[1, 1]]), radius=1, label=1).tolist()
+    [[0, 1, 0, 0], [1, 1, 1, 0], [0, 1, 0, 0]]
+    """
+    cells, label = _check_map(cells), _check_label(label)
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 2 or not 1 <= len(points) <= MAX_STROKE_POINTS:
+        raise InputError(f"brush points must be a list of 1..{MAX_STROKE_POINTS} [row, col] pairs, "
+                         f"got shape {points.shape}")
+    if isinstance(radius, bool) or int(radius) != radius or not 0 <= radius <= MAX_BRUSH_RADIUS:
+        raise InputError(f"brush radius must be an integer number of cells in 0..{MAX_BRUSH_RADIUS}, got {radius!r}")
+    d_row, d_col = brush_footprint(int(radius))
+    row = (points[:, :1].astype(np.int64) + d_row).ravel()
+    col = (points[:, 1:].astype(np.int64) + d_col).ravel()
+    rows, cols = cells.shape
+    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+    out = cells.copy()
+    row, col = row[inside], col[inside]
+    paint = out[row, col] != IGNORE
+    out[row[paint], col[paint]] = label
+    return out
+
+
+def _integer_pair(value, what: str) -> tuple[int, int]:
+    if (not isinstance(value, (list, tuple)) or len(value) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)):
+        raise InputError(f"{what} must be a pair of integers, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+def apply_operations(cells: np.ndarray, operations: list) -> np.ndarray:
+    """Replay the page's edit log in order on a label map.
+
+    operations : list of dicts, each
+        {"tool": "rectangle", "rows": [r0, r1], "cols": [c0, c1], "label": 0 | 1} or
+        {"tool": "brush", "points": [[r, c], ...], "radius": r, "label": 0 | 1}.
+
+    >>> apply_operations(np.ones((2, 2), np.uint8), [{"tool": "rectangle", "rows": [0, 0], "cols": [0, 1],
+    ...                                                "label": 0}]).tolist()
+    [[0, 0], [1, 1]]
+    """
+    out = _check_map(cells).copy()
+    if not isinstance(operations, list):
+        raise InputError(f"operations must be a list, got {type(operations).__name__}")
+    for index, operation in enumerate(operations):
+        if not isinstance(operation, dict) or operation.get("tool") not in TOOLS:
+            tool = operation.get("tool") if isinstance(operation, dict) else operation
+            raise InputError(f"operation {index} must have a tool from {', '.join(TOOLS)}, got {tool!r}")
+        try:
+            if operation["tool"] == "rectangle":
+                out = apply_rectangle(out, rows=_integer_pair(operation.get("rows"), "rectangle rows"),
+                                      cols=_integer_pair(operation.get("cols"), "rectangle cols"),
+                                      label=operation.get("label"))
+            else:
+                points = operation.get("points")
+                if not isinstance(points, list) or not all(isinstance(p, list) for p in points):
+                    raise InputError(f"brush points must be a list of [row, col] pairs, got {points!r:.60}")
+                pairs = np.array([_integer_pair(p, "a brush point") for p in points], dtype=np.int64).reshape(-1, 2)
+                out = apply_brush(out, points=pairs, radius=operation.get("radius"), label=operation.get("label"))
+        except InputError as error:
+            raise InputError(f"operation {index}: {error}") from None
+    return out
+
+
+def relabel_points(point_labels: np.ndarray, point_cell: np.ndarray, old_cells: np.ndarray,
+                   new_cells: np.ndarray) -> np.ndarray:
+    """Carry a corrected label map back to the points: a point whose cell changed takes the cell's new
+    label; every other point (untouched cells, NaN rows, points off the grid) keeps its own label.
+
+    point_labels : (N,) uint8. point_cell : (N,) int64 flat cell of each point (-1 = none), from
+    cloud_to_depth on the map's grid. old_cells, new_cells : (rows, cols) uint8 maps before and after.
+
+    >>> relabel_points(np.array([1, 1, 0, 1], np.uint8), np.array([0, 0, 1, -1]),
+    ...                np.array([[1, 0]], np.uint8), np.array([[0, 0]], np.uint8)).tolist()
+    [0, 0, 0, 1]
+    """
+    old_cells, new_cells = _check_map(old_cells), _check_map(new_cells)
+    if old_cells.shape != new_cells.shape:
+        raise InputError(f"corrected map shape {new_cells.shape} does not match the map shape {old_cells.shape}")
+    if np.shape(point_labels) != np.shape(point_cell):
+        raise InputError(f"point labels shape {np.shape(point_labels)} does not match {np.shape(point_cell)}")
+    changed = (old_cells != new_cells).ravel()
+    out = np.asarray(point_labels, dtype=np.uint8).copy()
+    projected = np.flatnonzero(point_cell >= 0)
+    moved = projected[changed[point_cell[projected]]]
+    out[moved] = new_cells.ravel()[point_cell[moved]]
+    return out
