@@ -16,6 +16,7 @@ from binseg._checks import InputError
 COMMAND_MODULES = (
     "binseg.commands",
     "binseg.autolabel.command",
+    "binseg.relabel.command",
     "binseg.simulation.command",
     "binseg.training.command",
     "binseg.evaluation.command",
