@@ -39,11 +39,17 @@ def _run_train(args) -> int:
 
     options = {name: getattr(args, name) for name in _TRAIN_OPTIONS if getattr(args, name) is not None}
     options["hyper"] = dict(args.hyper or [])
+    if args.base_channels is not None:
+        options["hyper"].setdefault("channels" if args.arch == "pcnn" else "base_channels", args.base_channels)
     options["resume"] = args.resume
     options["augment"] = not args.no_augment
     options["progress"] = not args.no_progress
     # Training's own default frame is small (CPU real-time); the paper's 800 is one flag away.
     preprocess = preprocess_config_from_args(args, base=PreprocessConfig(**_TRAIN_PREPROCESS))
+    if getattr(args, "pixel_size_rule", None) is not None:  # older core parsers lack this flag
+        from dataclasses import replace
+
+        preprocess = replace(preprocess, pixel_size_rule=args.pixel_size_rule)
     best = train(data=args.data, out=args.out, preprocess=preprocess, **options)
     from binseg.network.checkpoint import load_checkpoint
 
@@ -83,7 +89,9 @@ def register(subparsers) -> None:
 
     parser = subparsers.add_parser(
         "train", help="train a network on labelled datasets",
-        description="Train a segmentation network on one or more labelled dataset folders (mixed). Writes "
+        description="Train a segmentation network on one or more labelled dataset folders (mixed). Training's "
+                    "preprocessing defaults differ from `project`'s: 256-pixel frames, 2 mm pixels, rule auto "
+                    "(the real-time setting; --frame-size 800 --pixel-size 1 --pixel-size-rule paper is the paper's). Writes "
                     "OUT/best.pt (lowest validation loss) and OUT/last.pt, self-describing checkpoints that "
                     "`segment` and `evaluate` use alone, plus logs, curves.png and Lightning checkpoints for "
                     "--resume. Defaults not shown here are the paper's (see docs/NETWORKS.md).")
@@ -93,13 +101,15 @@ def register(subparsers) -> None:
     model.add_argument("--arch", choices=("unet", "fcn8s", "pcnn"), default=None, help="network (default unet)")
     model.add_argument("--hyper", type=_hyper_value, action="append", metavar="NAME=VALUE",
                        help="network hyperparameter, repeatable (e.g. base_channels=16)")
+    model.add_argument("--base-channels", type=int, default=None,
+                       help="shortcut for --hyper base_channels=N (unet; channels for pcnn)")
     model.add_argument("--pretrained-backbone", type=Path, default=None, metavar="FILE",
                        help="fcn8s: torchvision vgg16 ImageNet weights (.pth) to start from; never downloaded")
     optimisation = parser.add_argument_group("optimisation (defaults: the paper's)")
     optimisation.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 350)")
     optimisation.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")
     optimisation.add_argument("--batch-size", type=int, default=None, help="frames per batch (default 12)")
-    optimisation.add_argument("--learning-rate", type=float, default=None, help="Adam step size (default 1e-5)")
+    optimisation.add_argument("--learning-rate", "--lr", type=float, default=None, help="Adam step size (default 1e-5)")
     optimisation.add_argument("--loss", choices=("class_mean", "pixel"), default=None,
                               help="cross-entropy averaged per class then over classes (default, paper) or per pixel")
     optimisation.add_argument("--seed", type=int, default=None)
