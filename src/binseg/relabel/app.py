@@ -183,5 +183,10 @@ def run_editor(dataset: Path, *, port: int = DEFAULT_PORT, open_browser: bool = 
         if open_browser:
             webbrowser.open(url)
 
-    server.run(on_started=announce)
+    try:
+        server.run(on_started=announce)
+    except KeyboardInterrupt:
+        # uvicorn shuts down cleanly on Ctrl+C and then re-raises it: stopping the editor is no error.
+        pass
+    print("label editor stopped; every saved label is on disk", flush=True)
     return 0

@@ -127,26 +127,47 @@ def apply_operations(cells: np.ndarray, operations: list) -> np.ndarray:
     return out
 
 
-def relabel_points(point_labels: np.ndarray, point_cell: np.ndarray, old_cells: np.ndarray,
-                   new_cells: np.ndarray) -> np.ndarray:
-    """Carry a corrected label map back to the points: a point whose cell changed takes the cell's new
-    label; every other point (untouched cells, NaN rows, points off the grid) keeps its own label.
+def operation_footprint(shape: tuple[int, int], operations: list) -> np.ndarray:
+    """(rows, cols) bool: the cells any operation of an edit log covers, whatever their label.
+
+    >>> operation_footprint((2, 3), [{"tool": "rectangle", "rows": [0, 0], "cols": [1, 5], "label": 0}]).tolist()
+    [[False, True, True], [False, False, False]]
+    """
+    # Painting a background map with workpiece, one operation at a time, marks what each one covers
+    # (this also validates the log exactly as apply_operations does).
+    covered = np.zeros(shape, dtype=bool)
+    blank = np.zeros(shape, dtype=np.uint8)
+    for index, operation in enumerate(operations):
+        painted = apply_operations(blank, [{**operation, "label": WORKPIECE}] if isinstance(operation, dict)
+                                   else [operation])
+        covered |= painted == WORKPIECE
+    return covered
+
+
+def relabel_points(point_labels: np.ndarray, point_cell: np.ndarray, cells: np.ndarray,
+                   edited: np.ndarray) -> np.ndarray:
+    """Carry a corrected label map back to the points: every point in an edited cell takes the cell's
+    corrected label (also points hidden below the cell's highest one); every other point (untouched
+    cells, NaN rows, points off the grid) keeps its own label.
 
     point_labels : (N,) uint8. point_cell : (N,) int64 flat cell of each point (-1 = none), from
-    cloud_to_depth on the map's grid. old_cells, new_cells : (rows, cols) uint8 maps before and after.
+    cloud_to_depth on the map's grid. cells : (rows, cols) uint8 corrected map. edited : (rows, cols) bool
+    cells the edits covered (operation_footprint), or where the map changed.
 
     >>> relabel_points(np.array([1, 1, 0, 1], np.uint8), np.array([0, 0, 1, -1]),
-    ...                np.array([[1, 0]], np.uint8), np.array([[0, 0]], np.uint8)).tolist()
-    [0, 0, 0, 1]
+    ...                np.array([[0, 1]], np.uint8), np.array([[True, True]])).tolist()
+    [0, 0, 1, 1]
     """
-    old_cells, new_cells = _check_map(old_cells), _check_map(new_cells)
-    if old_cells.shape != new_cells.shape:
-        raise InputError(f"corrected map shape {new_cells.shape} does not match the map shape {old_cells.shape}")
+    cells = _check_map(cells)
+    edited = np.asarray(edited, dtype=bool)
+    if edited.shape != cells.shape:
+        raise InputError(f"edited cells shape {edited.shape} does not match the map shape {cells.shape}")
     if np.shape(point_labels) != np.shape(point_cell):
         raise InputError(f"point labels shape {np.shape(point_labels)} does not match {np.shape(point_cell)}")
-    changed = (old_cells != new_cells).ravel()
     out = np.asarray(point_labels, dtype=np.uint8).copy()
     projected = np.flatnonzero(point_cell >= 0)
-    moved = projected[changed[point_cell[projected]]]
-    out[moved] = new_cells.ravel()[point_cell[moved]]
+    moved = projected[edited.ravel()[point_cell[projected]]]
+    new = cells.ravel()[point_cell[moved]]
+    keep = new == IGNORE  # an IGNORE cell has no label to give
+    out[moved[~keep]] = new[~keep]
     return out

@@ -150,7 +150,7 @@ class DatasetStore:
 
     def save(self, name: str, *, revision: int, operations: list) -> ScanView:
         """Apply the page's edit log to the labels it was shown (at `revision`) and save everything."""
-        from binseg.relabel.edits import apply_operations, relabel_points
+        from binseg.relabel.edits import apply_operations, operation_footprint, relabel_points
 
         with self._lock:
             view = self.view(name)
@@ -158,7 +158,8 @@ class DatasetStore:
                 raise StaleRevision(f"scan {name} was saved elsewhere (revision {view.revision}, this page has "
                                     f"{revision}); reload it to see those labels")
             corrected = apply_operations(view.cells, operations)
-            point_labels = relabel_points(view.point_labels, view.point_cell, view.cells, corrected)
+            edited = operation_footprint(corrected.shape, operations) | (corrected != view.cells)
+            point_labels = relabel_points(view.point_labels, view.point_cell, corrected, edited)
             folder = self.folder(name)
             auto_path = _inside(self.root, label_map_path(folder, "auto"))
             if not auto_path.exists():
