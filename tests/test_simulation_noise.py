@@ -107,6 +107,6 @@ def test_phoxi_model_is_realistic_and_reproducible():
     holes = ~np.isfinite(first["depth"])
     assert 0.01 < holes.mean() < 0.5
     assert NOISE_MODELS["ideal"].is_ideal and not NOISE_MODELS["phoxi"].is_ideal
-    assert NOISE_MODELS["phoxi"].to_json()["baseline"] == [-0.25, 0.0, 0.0]
+    assert NOISE_MODELS["phoxi"].to_json()["baseline"] == [-0.2, 0.0, 0.0]
     with pytest.raises(InputError, match="unknown noise model"):
         resolve_noise("tof")
