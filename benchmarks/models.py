@@ -62,6 +62,8 @@ def main() -> None:
             model = create_model(name, **hyper).eval()
             parameters = sum(p.numel() for p in model.parameters())
             for size in args.sizes:
+                if name == "pcnn" and size != args.ratio_size:
+                    continue  # seconds per map: one size is enough for the ratio
                 repeats = 1 if name == "pcnn" or (name == "fcn8s" and size > 320) else args.repeats
                 seconds = time_forward(model, size, repeats)
                 measured[(label, size)] = seconds
