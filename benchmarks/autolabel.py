@@ -8,7 +8,8 @@ before and after the closing of the labelled depth map, over a sweep of s_gc, d_
 
     .venv/bin/python benchmarks/autolabel.py                 # both parts (a few minutes on 2 cores)
     .venv/bin/python benchmarks/autolabel.py --part speed
-    .venv/bin/python benchmarks/autolabel.py --part quality --scenes 3 --empty-scans 3
+    .venv/bin/python benchmarks/autolabel.py --part quality --scenes 3 --empty-scans 3 --noise phoxi \\
+        --smoothings 0 --cell-sizes 2 3 5 --d-maxes 2 3 4 6 --neighbours false true
 """
 
 from __future__ import annotations
@@ -85,47 +86,52 @@ def speed() -> None:
           f"{pairs_s / query_s:.1f}x faster; same labels: {bool(((labels == 0) == pairs).all())}")
 
 
-def _simulate(num_scenes: int, num_empty: int, resolution: int, workpieces: list[str], bin_name: str):
+def _simulate(num_scenes: int, num_empty: int, resolution: int, workpieces: list[str], bin_name: str, noise: str):
     from binseg.simulation import simulate_empty_scan, simulate_scene
 
-    empties = [simulate_empty_scan(bin=bin_name, seed=1000 + k, resolution=resolution).points.reshape(-1, 3)
+    empties = [simulate_empty_scan(bin=bin_name, seed=1000 + k, resolution=resolution, noise=noise).points.reshape(-1, 3)
                for k in range(num_empty)]
     filled = []
     for scene in range(num_scenes):
         workpiece = workpieces[scene % len(workpieces)]
-        for scan in simulate_scene(bin=bin_name, workpiece=workpiece, seed=scene, resolution=resolution):
+        for scan in simulate_scene(bin=bin_name, workpiece=workpiece, seed=scene, resolution=resolution, noise=noise):
             filled.append((workpiece, scan.points.reshape(-1, 3), scan.labels.reshape(-1)))
     return empties, filled
 
 
 def quality(args) -> None:
     preprocess = PreprocessConfig()
-    start = time.perf_counter()
-    empties, filled = _simulate(args.scenes, args.empty_scans, args.resolution, args.workpieces, args.bin)
-    print(f"simulated {len(empties)} empty and {len(filled)} filled scans of '{args.bin}' "
-          f"({', '.join(args.workpieces)}; {args.resolution}^2 pixels, phoxi noise) in {time.perf_counter() - start:.0f} s")
-    rows = []
-    for cell_mm in args.cell_sizes:
-        reference = build_reference(empties, cell_size=cell_mm / 1000)
-        for d_mm, neighbours in itertools.product(args.d_maxes, (False, True)):
-            before, after = [], []
-            for _, points, truth in filled:
-                labels = label_by_difference(points, reference, d_max=d_mm / 1000, check_neighbours=neighbours)
-                closed = label_depth_map(points, labels, pixel_size=preprocess.pixel_size,
-                                         pixel_size_rule=preprocess.pixel_size_rule, frame_size=preprocess.frame_size,
-                                         fill_kernel=preprocess.fill_kernel, closing_kernel=3).point_labels
-                before.append(label_agreement(labels, truth)["mean_iou"])
-                after.append(label_agreement(closed, truth)["mean_iou"])
-            rows.append((cell_mm, d_mm, neighbours, float(np.mean(before)), float(np.mean(after)), float(np.min(after))))
-    print(f"\n{'s_gc mm':>8} {'d_max mm':>9} {'neighbours':>10} {'mIoU raw':>9} {'mIoU closed':>12} {'worst scan':>11}")
-    for cell_mm, d_mm, neighbours, before, after, worst in rows:
-        print(f"{cell_mm:8g} {d_mm:9g} {str(neighbours):>10} {before:9.2%} {after:12.2%} {worst:11.2%}")
-    best = max(rows, key=lambda row: row[4])
-    print(f"\nbest: s_gc {best[0]:g} mm, d_max {best[1]:g} mm, neighbours {best[2]}: "
-          f"{best[3]:.2%} -> {best[4]:.2%} mean IoU after closing")
     defaults = AutolabelConfig()
-    print(f"defaults (AutolabelConfig): s_gc {defaults.cell_size * 1e3:g} mm, d_max {defaults.d_max * 1e3:g} mm, "
-          f"neighbours {defaults.check_neighbours}, closing kernel {defaults.closing_kernel}")
+    for noise in args.noise:
+        start = time.perf_counter()
+        empties, filled = _simulate(args.scenes, args.empty_scans, args.resolution, args.workpieces, args.bin, noise)
+        print(f"\nsimulated {len(empties)} empty and {len(filled)} filled scans of '{args.bin}' "
+              f"({', '.join(args.workpieces)}; {args.resolution}^2 pixels, {noise} noise) in "
+              f"{time.perf_counter() - start:.0f} s; closing kernel {defaults.closing_kernel}")
+        rows = []
+        for smoothing_mm, cell_mm in itertools.product(args.smoothings, args.cell_sizes):
+            reference = build_reference(empties, cell_size=cell_mm / 1000, smoothing=smoothing_mm / 1000)
+            for d_mm, neighbours in itertools.product(args.d_maxes, args.neighbours):
+                before, after = [], []
+                for _, points, truth in filled:
+                    labels = label_by_difference(points, reference, d_max=d_mm / 1000, check_neighbours=neighbours)
+                    closed = label_depth_map(points, labels, pixel_size=preprocess.pixel_size,
+                                             pixel_size_rule=preprocess.pixel_size_rule,
+                                             frame_size=preprocess.frame_size, fill_kernel=preprocess.fill_kernel,
+                                             closing_kernel=defaults.closing_kernel).point_labels
+                    before.append(label_agreement(labels, truth)["mean_iou"])
+                    after.append(label_agreement(closed, truth)["mean_iou"])
+                rows.append((smoothing_mm, cell_mm, d_mm, neighbours, float(np.mean(before)), float(np.mean(after)),
+                             float(np.min(after))))
+        print(f"{'smooth mm':>9} {'s_gc mm':>8} {'d_max mm':>9} {'neighbours':>10} {'mIoU raw':>9} "
+              f"{'mIoU closed':>12} {'worst scan':>11}")
+        for smoothing_mm, cell_mm, d_mm, neighbours, before, after, worst in rows:
+            print(f"{smoothing_mm:9g} {cell_mm:8g} {d_mm:9g} {str(neighbours):>10} {before:9.2%} {after:12.2%} {worst:11.2%}")
+        best = max(rows, key=lambda row: row[5])
+        print(f"best ({noise}): smoothing {best[0]:g} mm, s_gc {best[1]:g} mm, d_max {best[2]:g} mm, neighbours "
+              f"{best[3]}: {best[4]:.2%} -> {best[5]:.2%} mean IoU after closing")
+    print(f"defaults (AutolabelConfig): smoothing {defaults.smoothing * 1e3:g} mm, s_gc {defaults.cell_size * 1e3:g} mm, "
+          f"d_max {defaults.d_max * 1e3:g} mm, neighbours {defaults.check_neighbours}, closing {defaults.closing_kernel}")
 
 
 def main() -> None:
@@ -136,8 +142,12 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=512, help="simulated camera image side, pixels")
     parser.add_argument("--bin", default="euro_quarter")
     parser.add_argument("--workpieces", nargs="+", default=["plate_holes", "l_bracket", "flange"])
-    parser.add_argument("--cell-sizes", type=float, nargs="+", default=[2.0, 3.0, 5.0], help="s_gc values, mm")
-    parser.add_argument("--d-maxes", type=float, nargs="+", default=[2.0, 3.0, 4.0, 6.0], help="d_max values, mm")
+    parser.add_argument("--noise", nargs="+", default=["phoxi", "ideal"], help="simulator noise models")
+    parser.add_argument("--smoothings", type=float, nargs="+", default=[0.0, 3.0, 5.0], help="smoothing cells, mm")
+    parser.add_argument("--cell-sizes", type=float, nargs="+", default=[3.0], help="s_gc values, mm")
+    parser.add_argument("--d-maxes", type=float, nargs="+", default=[2.0, 3.0, 4.0], help="d_max values, mm")
+    parser.add_argument("--neighbours", type=lambda v: v.lower() in ("1", "true", "yes"), nargs="+",
+                        default=[True], help="check the neighbouring cells (true/false; several to compare)")
     args = parser.parse_args()
     if args.part in ("speed", "both"):
         speed()

@@ -7,7 +7,8 @@ import pytest
 
 from binseg._checks import InputError
 from binseg.autolabel import (build_reference, check_alignment, label_by_difference, merge_clouds,
-                              unreferenced_fraction, xy_overlap)
+                              smooth_heights, unreferenced_fraction, xy_overlap)
+from binseg.autolabel.dataset import label_agreement
 from binseg.synthetic import make_toy_scene
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE
 
@@ -88,6 +89,32 @@ def test_points_outside_the_reference_are_workpiece():
     assert unreferenced_fraction(points, reference) == 0.5
 
 
+def test_smooth_heights_is_a_per_cell_median_on_world_aligned_cells():
+    # Cells of 1 mm centred on multiples of 1 mm: the first three points share the cell of x = 0.
+    points = np.array([[-0.0004, 0, 0.0], [0.0001, 0, 0.004], [0.0004, 0, 0.001],
+                       [0.0011, 0, 0.009], [np.nan, 0, 0]], np.float32)
+    out = smooth_heights(points, cell_size=0.001)
+    np.testing.assert_allclose(out[:4, 2], [0.001, 0.001, 0.001, 0.009])
+    np.testing.assert_array_equal(out[:4, :2], points[:4, :2])
+    assert np.isnan(out[4, 0]) and points[0, 2] == 0.0  # NaN rows stay NaN; input untouched
+    assert np.isnan(smooth_heights(np.full((2, 3), np.nan), cell_size=0.001)).all()
+
+
+def test_smoothing_recovers_thin_parts_under_sensor_noise():
+    # 4 mm plates, 1.5 mm height noise in the filled and the empty scans: point by point, the plates'
+    # points often lie within d_max of a noisy empty point; cell medians separate them again.
+    scene = dict(bin_size=(0.12, 0.1), part_size=(0.04, 0.03), num_parts=2, spacing=0.001, dropout=0.05,
+                 noise_std=0.0015)
+    filled = make_toy_scene(seed=5, **scene)
+    empties = [make_toy_scene(seed=s, **{**scene, "num_parts": 0}).points for s in (6, 7)]
+    raw = label_by_difference(filled.points, build_reference(empties, cell_size=0.003), d_max=0.002)
+    smoothed = label_by_difference(filled.points, build_reference(empties, cell_size=0.003, smoothing=0.003),
+                                   d_max=0.002)
+    raw_iou = label_agreement(raw, filled.labels)["mean_iou"]
+    smoothed_iou = label_agreement(smoothed, filled.labels)["mean_iou"]
+    assert raw_iou < 0.75 and smoothed_iou > 0.9, (raw_iou, smoothed_iou)
+
+
 def test_merge_drops_nan_and_counts_scans():
     reference = build_reference([np.zeros((2, 3)), np.array([[np.nan, 0, 0], [0.001, 0, 0]])], cell_size=0.002)
     assert reference.num_points == 3 and reference.num_scans == 2
@@ -128,6 +155,8 @@ def test_bad_input():
         build_reference([np.zeros((1, 3))], cell_size=0.0)
     with pytest.raises(InputError, match="cell size s_gc must be a positive length"):
         build_reference([np.zeros((1, 3))], cell_size=0.5)
+    with pytest.raises(InputError, match="smoothing cell size must be a positive length"):
+        build_reference([np.zeros((1, 3))], cell_size=0.002, smoothing=-0.001)
     with pytest.raises(InputError, match="makes .* cells"):
         build_reference([np.array([[0, 0, 0], [100.0, 100.0, 0]])], cell_size=0.001)
     reference = build_reference([np.zeros((1, 3))], cell_size=0.002)

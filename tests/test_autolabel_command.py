@@ -30,7 +30,9 @@ def scans(tmp_path):
 
 
 def _run(*argv):
-    return main(["autolabel", *map(str, argv)])
+    # The toy scenes have no sensor noise: the paper's rule on raw points (no smoothing) is exact there.
+    extra = [] if "--smoothing" in argv else ["--smoothing", "0"]
+    return main(["autolabel", *map(str, argv), *extra])
 
 
 def test_writes_a_dataset_training_reads(scans, tmp_path, capsys):
@@ -68,7 +70,7 @@ def test_dataset_input_reports_agreement_with_its_labels(scans, tmp_path, capsys
     assert re.search(r"mean IoU vs the inputs' labels 9\d\.\d\d% -> 100\.00% after closing", printed), printed
     info = json.loads((out / "dataset.json").read_text())
     assert info["autolabel"] == {"cell_size": 0.003, "d_max": 0.0025, "check_neighbours": False,
-                                 "closing_kernel": 1, "bin_id": "left"}
+                                 "smoothing": 0.0, "closing_kernel": 1, "bin_id": "left"}
     assert empty_bin_cloud_path(out, "left").is_file()
 
 
@@ -101,6 +103,8 @@ def test_bad_input(scans, tmp_path, capsys):
     _fails(capsys, "--empty", empty, "--filled", tmp_path / "folder", "--out", out,
            match="is a folder but not a binseg dataset")
     _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--d-max", "-1", match="d_max must be")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--smoothing", "-2",
+           match="smoothing cell size must be a positive length")
     _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--bin-id", "../x", match="bin id must be")
     _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--closing-kernel", "4",
            match="closing kernel must be")

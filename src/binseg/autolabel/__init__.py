@@ -5,7 +5,7 @@ dataset.py: a labelled dataset in the project layout; command.py: `binseg autola
 """
 
 from binseg.autolabel.difference import (EmptyReference, build_reference, check_alignment, label_by_difference,
-                                         merge_clouds, unreferenced_fraction, xy_overlap)
+                                         merge_clouds, smooth_heights, unreferenced_fraction, xy_overlap)
 
-__all__ = ["EmptyReference", "build_reference", "check_alignment", "label_by_difference", "merge_clouds",
+__all__ = ["EmptyReference", "build_reference", "check_alignment", "label_by_difference", "merge_clouds", "smooth_heights",
            "unreferenced_fraction", "xy_overlap"]

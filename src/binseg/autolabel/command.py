@@ -62,6 +62,8 @@ def config_from_args(args):
         changes["cell_size"] = args.cell_size / 1000
     if args.d_max is not None:
         changes["d_max"] = args.d_max / 1000
+    if args.smoothing is not None:
+        changes["smoothing"] = args.smoothing / 1000
     for name in ("check_neighbours", "closing_kernel", "bin_id"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
@@ -84,7 +86,8 @@ def _run_autolabel(args) -> int:
         if overlap < 0.5:
             raise InputError(f"empty scan {scan.name} must show the same bin as {empty[0].name}, got only "
                              f"{overlap:.0%} XY overlap; check --units, --extrinsics and --frame")
-    reference = build_reference([scan.flat_points for scan in empty], cell_size=config.cell_size)
+    reference = build_reference([scan.flat_points for scan in empty], cell_size=config.cell_size,
+                                smoothing=config.smoothing)
     filled = (scan for path in args.filled for scan in _read_inputs(path, args, role="filled"))
     summary = write_autolabel_dataset(args.out, reference, filled, config=config, preprocess=preprocess,
                                       num_scans=num_filled, overwrite=args.overwrite,
@@ -92,7 +95,7 @@ def _run_autolabel(args) -> int:
                                                        "filled": [str(p) for p in args.filled]}})
     line = (f"labelled {summary['num_scans']} scans against {reference.num_points} points of "
             f"{reference.num_scans} empty-bin scans (s_gc {config.cell_size * 1000:g} mm, d_max "
-            f"{config.d_max * 1000:g} mm)")
+            f"{config.d_max * 1000:g} mm, smoothing {config.smoothing * 1000:g} mm)")
     if "mean_iou_vs_input_labels" in summary:
         iou = summary["mean_iou_vs_input_labels"]
         line += f"; mean IoU vs the inputs' labels {iou['difference']:.2%} -> {iou['closed']:.2%} after closing"
@@ -118,6 +121,9 @@ def register(subparsers) -> None:
     group.add_argument("--cell-size", type=float, default=None, metavar="MM", help="grid cell s_gc, millimetres")
     group.add_argument("--d-max", type=float, default=None, metavar="MM",
                        help="largest distance to an empty-bin point for background, millimetres")
+    group.add_argument("--smoothing", type=float, default=None, metavar="MM",
+                       help="median of heights per cell of this size before the comparison, millimetres "
+                            "(0 = the paper's rule on raw points)")
     group.add_argument("--neighbours", dest="check_neighbours", action=argparse.BooleanOptionalAction,
                        default=None, help="also search the 8 neighbouring cells")
     group.add_argument("--closing-kernel", type=int, default=None, metavar="K",

@@ -15,6 +15,8 @@ class AutolabelConfig:
     d_max : largest 3-D distance from a filled point to an empty-bin point of its cell for it to be
         background, metres.
     check_neighbours : also look for empty-bin points in the 8 neighbouring cells.
+    smoothing : cell size of the per-cell median of heights applied to empty and filled scans before
+        equation 2, metres; 0 = the paper's rule on raw points (right for a low-noise sensor).
     closing_kernel : side of the square of the morphological closing of the labelled depth map, cells
         (odd; 1 = no closing).
     bin_id : name of the bin position the empty scans show (folder under empty_bins/).
@@ -23,6 +25,7 @@ class AutolabelConfig:
     cell_size: float = 0.002
     d_max: float = 0.002
     check_neighbours: bool = True
+    smoothing: float = 0.005
     closing_kernel: int = 3
     bin_id: str = "bin0"
 

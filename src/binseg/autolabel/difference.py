@@ -33,6 +33,8 @@ class EmptyReference:
     grid : the XY grid of cell size s_gc (metres) over the reference (plus a margin of 2 cells).
     has_points : (rows, cols) bool — cells that hold at least one reference point.
     num_scans : how many empty scans were merged.
+    smoothing : cell size of smooth_heights applied to the reference and to every filled scan before
+        equation 2, metres; 0 = the paper's rule on the raw points.
 
     The search space moves each point by (col, row) * _CELL_SEPARATION in x and y, so two points of
     different cells are always farther apart than any accepted d_max while two points of one cell keep
@@ -44,6 +46,7 @@ class EmptyReference:
     grid: Grid
     has_points: np.ndarray
     num_scans: int
+    smoothing: float
     _tree: object
 
     @property
@@ -105,11 +108,13 @@ def merge_clouds(clouds: list[np.ndarray]) -> np.ndarray:
     return merged
 
 
-def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float) -> EmptyReference:
+def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float, smoothing: float = 0.0) -> EmptyReference:
     """Merge the empty-bin scans and index them by XY cell of size cell_size.
 
     empty_clouds : list of (N_i, 3) float ndarrays — metres, world frame, z up; NaN rows are dropped.
     cell_size : s_gc, metres.
+    smoothing : 0, or the cell size (metres) of smooth_heights, applied to the merged reference here and
+        to each filled scan by label_by_difference.
 
     >>> ref = build_reference([np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])], cell_size=0.002)
     >>> ref.num_points, ref.grid.shape, int(ref.has_points.sum())
@@ -118,7 +123,9 @@ def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float) -> Empt
     from scipy.spatial import cKDTree
 
     cell_size = _check_length(cell_size, "cell size s_gc", MAX_CELL_SIZE)
+    smoothing = 0.0 if smoothing == 0 else _check_length(smoothing, "smoothing cell size", MAX_CELL_SIZE)
     points = merge_clouds(list(empty_clouds))
+    searched = smooth_heights(points, cell_size=smoothing) if smoothing else points
     low, high = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
     margin = _GRID_MARGIN_CELLS * cell_size
     cells = np.floor((high - low) / cell_size + 0.5).astype(np.int64) + 1 + 2 * _GRID_MARGIN_CELLS
@@ -132,10 +139,10 @@ def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float) -> Empt
     has_points[flat] = True
     # An unbalanced tree with larger leaves builds about twice as fast and queries as fast here
     # (measured in benchmarks/autolabel.py).
-    tree = cKDTree(_search_points(points, row, col), leafsize=32, balanced_tree=False,
+    tree = cKDTree(_search_points(searched, row, col), leafsize=32, balanced_tree=False,
                    compact_nodes=False)
     return EmptyReference(points=points, grid=grid, has_points=has_points.reshape(grid.shape),
-                          num_scans=len(empty_clouds), _tree=tree)
+                          num_scans=len(empty_clouds), smoothing=smoothing, _tree=tree)
 
 
 def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *, d_max: float,
@@ -143,7 +150,8 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
     """Equation 2: label each filled point BACKGROUND if an empty-bin point of its cell is within d_max.
 
     filled_points : (N, 3) float ndarray — metres, the reference's world frame, z up; NaN rows allowed.
-    reference : the merged empty-bin scans (build_reference), whose grid cell size is s_gc.
+    reference : the merged empty-bin scans (build_reference), whose grid cell size is s_gc; with
+        reference.smoothing the filled heights are smoothed the same way first.
     d_max : metres, 3-D Euclidean distance.
     check_neighbours : also accept empty-bin points of the 8 neighbouring cells, so a point near a cell
         border is not called workpiece only because its own cell's reference points lie across it.
@@ -162,6 +170,8 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
         raise TypeError(f"reference must be an EmptyReference, got {type(reference).__name__}; "
                         "build it with build_reference(empty_clouds, cell_size=...)")
     d_max = _check_length(d_max, "d_max", MAX_D_MAX)
+    if reference.smoothing:
+        filled_points = smooth_heights(filled_points, cell_size=reference.smoothing)
     labels = np.full(len(filled_points), IGNORE, dtype=np.uint8)
     finite = np.flatnonzero(np.isfinite(filled_points).all(axis=1))
     labels[finite] = WORKPIECE
@@ -180,6 +190,43 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
         is_background[np.flatnonzero(todo)[np.isfinite(distance)]] = True
     labels[index[is_background]] = BACKGROUND
     return labels
+
+
+def smooth_heights(points: np.ndarray, *, cell_size: float) -> np.ndarray:
+    """Replace each point's z by the median z of the points in its XY cell (size cell_size, metres).
+
+    points : (N, 3) float ndarray — metres, z up; NaN rows stay NaN. Returns a new (N, 3) float32 array
+    with x and y unchanged. A sensor whose depth noise is comparable to the part thickness (the PhoXi
+    model at 2.4 m: 2 mm) makes equation 2 call thin parts background point by point; the median of a
+    cell's points keeps a part's top surface and cuts the noise (see docs/LABELLING.md for the figures).
+
+    >>> smooth_heights(np.array([[0, 0, 0.0], [0.001, 0, 3.0], [0.002, 0, 1.0], [0.05, 0, 7.0]]),
+    ...                cell_size=0.01)[:, 2].tolist()
+    [1.0, 1.0, 1.0, 7.0]
+    """
+    points = _check_points(points, "points")
+    cell_size = _check_length(cell_size, "smoothing cell size", MAX_CELL_SIZE)
+    out = np.asarray(points, dtype=np.float32).copy()
+    finite = np.flatnonzero(np.isfinite(out).all(axis=1))
+    if len(finite) == 0:
+        return out
+    # Cells on multiples of cell_size in the world frame, so the empty and the filled scans of a bin are
+    # smoothed over the very same cells.
+    low = np.floor(out[finite, :2].min(axis=0) / cell_size) * cell_size
+    cells = np.floor((out[finite, :2].max(axis=0) - low) / cell_size + 0.5).astype(np.int64) + 1
+    grid = Grid(origin_xy=(float(low[0]), float(low[1])), pixel_size=cell_size, shape=(int(cells[1]), int(cells[0])))
+    cell = grid.cells_of(out[finite])
+    z = out[finite, 2]
+    # Sorting by (cell, z) puts every cell's heights in order; the middle one of each run is its median.
+    order = np.lexsort((z, cell))
+    sorted_cell = cell[order]
+    starts = np.flatnonzero(np.r_[True, sorted_cell[1:] != sorted_cell[:-1]])
+    counts = np.diff(np.r_[starts, len(order)])
+    medians = z[order[starts + (counts - 1) // 2]]
+    smoothed = np.empty_like(z)
+    smoothed[order] = np.repeat(medians, counts)
+    out[finite, 2] = smoothed
+    return out
 
 
 def unreferenced_fraction(filled_points: np.ndarray, reference: EmptyReference) -> float:
