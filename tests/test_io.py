@@ -169,3 +169,15 @@ def test_bad_files(tmp_path):
     (tmp_path / "bad.csv").write_text("x,y\n1,2\n")
     with pytest.raises(InputError, match="at least 3 columns"):
         read_cloud(tmp_path / "bad.csv")
+
+
+def test_dataset_cloud_npz_keeps_its_labels(tmp_path):
+    points = np.arange(2 * 3 * 3, dtype=np.float32).reshape(2, 3, 3) + 1
+    labels = np.array([[0, 1, 1], [0, 255, 1]], np.uint8)
+    np.savez(tmp_path / "cloud.npz", points=points, labels=labels)
+    cloud = read_cloud(tmp_path / "cloud.npz")
+    assert cloud.organized_shape == (2, 3)
+    assert cloud.labels.tolist() == [0, 1, 1, 0, 255, 1]
+    np.savez(tmp_path / "bad.npz", points=points, labels=np.zeros(4, np.uint8))
+    with pytest.raises(InputError, match="labels must have one value per point"):
+        read_cloud(tmp_path / "bad.npz")

@@ -132,16 +132,18 @@ def _read_text(path: Path) -> np.ndarray:
     return table[:, :3].astype(np.float32)
 
 
-def _read_array_file(path: Path) -> np.ndarray:
+def _read_array_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(points or depth array, per-point labels or None); a dataset scan's cloud.npz carries labels."""
     try:
         if path.suffix.lower() == ".npy":
-            return np.load(path, allow_pickle=False)
+            return np.load(path, allow_pickle=False), None
         with np.load(path, allow_pickle=False) as archive:
+            labels = archive["labels"] if "labels" in archive.files else None
             for key in ("points", "xyz", "cloud", "depth"):
                 if key in archive.files:
-                    return archive[key]
+                    return archive[key], labels
             if len(archive.files) == 1:
-                return archive[archive.files[0]]
+                return archive[archive.files[0]], None
             raise InputError(
                 f"{path} must hold an array named 'points' (or a single array), got {', '.join(archive.files)}"
             )
@@ -203,10 +205,11 @@ def read_cloud(
         intrinsics = read_intrinsics(intrinsics)
     is_depth_image = False
     organized: tuple[int, int] | None = None
+    labels = None
     if suffix in (".ply", ".pcd"):
         points, organized = _read_with_open3d(path)
     elif suffix in (".npy", ".npz"):
-        array = _read_array_file(path)
+        array, labels = _read_array_file(path)
         if not np.issubdtype(array.dtype, np.number):
             raise InputError(f"{path} must hold a numeric array, got dtype {array.dtype}")
         if array.ndim == 3 and array.shape[2] == 3:
@@ -255,7 +258,12 @@ def read_cloud(
         transform = None
     if transform is not None:
         points = (points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
-    return PointCloud(points=points, organized_shape=organized)
+    if labels is not None:
+        labels = np.asarray(labels)
+        if labels.size != len(points) or labels.ndim not in (1, 2):
+            raise InputError(f"{path}: labels must have one value per point ({len(points)}), got shape {labels.shape}")
+        labels = labels.reshape(-1).astype(np.uint8)
+    return PointCloud(points=points, organized_shape=organized, labels=labels)
 
 
 def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> Path:

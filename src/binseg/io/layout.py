@@ -54,6 +54,14 @@ def cloud_path(scan_folder: Path) -> Path:
     return Path(scan_folder) / "cloud.npz"
 
 
+def depth_png_path(scan_folder: Path) -> Path:
+    return Path(scan_folder) / "depth.png"
+
+
+def labels_png_path(scan_folder: Path) -> Path:
+    return Path(scan_folder) / "labels.png"
+
+
 def scan_json_path(scan_folder: Path) -> Path:
     return Path(scan_folder) / "scan.json"
 
