@@ -21,7 +21,7 @@ from binseg.network.predict import run_model
 
 #: (label, arch, hyper): the default real-time net, its variants, the paper's FCN-8s and the baseline.
 VARIANTS = {
-    "unet": [("unet-16 half-res stem (default)", "unet", {"base_channels": 16, "stem_stride": 2}),
+    "unet": [("unet-16 half-res stem (recommended)", "unet", {"base_channels": 16, "stem_stride": 2}),
              ("unet-16", "unet", {"base_channels": 16, "stem_stride": 1}),
              ("unet-8", "unet", {"base_channels": 8, "stem_stride": 1}),
              ("unet-8 half-res stem", "unet", {"base_channels": 8, "stem_stride": 2}),
