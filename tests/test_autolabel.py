@@ -169,3 +169,22 @@ def test_bad_input():
     with pytest.raises(TypeError, match="reference must be an EmptyReference, got ndarray"):
         label_by_difference(np.zeros((1, 3)), np.zeros((1, 3)), d_max=0.002)
     assert unreferenced_fraction(np.full((2, 3), np.nan), reference) == 0.0
+
+
+def test_simulated_bin_empty_and_one_part():
+    """The simulator's empty-bin scan and a scan of the same bin with one part (noise-free): the empty
+    scan against itself has no workpiece point, and the part gets exactly its points."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("open3d")
+    from binseg.simulation import simulate_empty_scan, simulate_scene
+
+    empty = simulate_empty_scan(bin="euro_eighth", noise="ideal", seed=1, resolution=192).points.reshape(-1, 3)
+    scan = simulate_scene(bin="euro_eighth", workpiece="flange", num_parts=1, noise="ideal", seed=2,
+                          resolution=192, scans_per_scene=1)[0]
+    reference = build_reference([empty], cell_size=0.003)
+    identical = label_by_difference(empty, reference, d_max=0.002, check_neighbours=True)
+    assert not (identical == WORKPIECE).any() and (identical == BACKGROUND).sum() > 20_000
+    labels = label_by_difference(scan.points.reshape(-1, 3), reference, d_max=0.002, check_neighbours=True)
+    truth = scan.labels.reshape(-1)
+    assert (truth == WORKPIECE).sum() > 100
+    np.testing.assert_array_equal(labels, truth)

@@ -41,7 +41,7 @@ def test_writes_a_dataset_training_reads(scans, tmp_path, capsys):
                 "--out", out) == 0
     assert "labelled 2 scans against" in capsys.readouterr().out
     info = read_dataset_info(out)
-    assert info["label_source"] == "auto" and info["autolabel"]["cell_size"] == 0.002
+    assert info["label_source"] == "auto" and info["autolabel"]["cell_size"] == 0.003
     read = read_dataset_scans(out)
     assert [scan.meta["label_source"] for scan in read] == ["auto", "auto"]
     for scan, truth in zip(read, (scans["filled_a_labels"], scans["filled_b_labels"])):

@@ -22,10 +22,10 @@ class AutolabelConfig:
     bin_id : name of the bin position the empty scans show (folder under empty_bins/).
     """
 
-    cell_size: float = 0.002
+    cell_size: float = 0.003
     d_max: float = 0.002
     check_neighbours: bool = True
-    smoothing: float = 0.005
+    smoothing: float = 0.0
     closing_kernel: int = 3
     bin_id: str = "bin0"
 
