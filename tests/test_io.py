@@ -181,3 +181,21 @@ def test_dataset_cloud_npz_keeps_its_labels(tmp_path):
     np.savez(tmp_path / "bad.npz", points=points, labels=np.zeros(4, np.uint8))
     with pytest.raises(InputError, match="labels must have one value per point"):
         read_cloud(tmp_path / "bad.npz")
+
+
+def test_scan_roi_makes_outside_points_missing(tmp_path):
+    from binseg.io.layout import Scan, read_scan, write_dataset_info, write_scan
+    from binseg.types import IGNORE
+
+    points = np.array([[[0.0, 0.0, 0.1], [0.5, 0.0, 0.2]], [[0.0, -0.3, 0.0], [0.1, 0.1, 0.0]]], np.float32)
+    labels = np.array([[1, 1], [0, 0]], np.uint8)
+    write_dataset_info(tmp_path, {"name": "t"})
+    folder = write_scan(tmp_path, 0, Scan(points=points, labels=labels, meta={"roi_xy": [-0.2, 0.2, -0.2, 0.2]}))
+    scan = read_scan(folder)
+    assert np.isnan(scan.points[0, 1]).all() and np.isnan(scan.points[1, 0]).all()
+    assert scan.labels.tolist() == [[1, IGNORE], [IGNORE, 0]]
+    raw = read_scan(folder, apply_roi=False)
+    assert np.array_equal(raw.points, points) and np.array_equal(raw.labels, labels)
+    write_scan(tmp_path, 1, Scan(points=points, labels=labels, meta={"roi_xy": [0.2, -0.2, 0, 1]}))
+    with pytest.raises(InputError, match="roi_xy must be"):
+        read_scan(tmp_path / "scans" / "000001")

@@ -9,7 +9,9 @@
                               255 unknown); optional semantic uint8 (0 none, 1 floor, 2 bin, 3 workpiece)
                               and instances uint16 (0 = no part, k = part k)
         scan.json             label_source "sim"|"auto"|"manual", camera intrinsics + T_world_from_cam,
-                              part poses T_world_from_part, scene metadata. Written LAST: a scan folder
+                              part poses T_world_from_part, scene metadata, optional roi_xy [x_min, x_max,
+                              y_min, y_max] (metres: the bin; read_scan treats points outside as missing,
+                              so training and evaluation see the bin only). Written LAST: a scan folder
                               without scan.json is incomplete and is redone or ignored.
         depth.png, labels.png optional pictures (uint16 camera depth in mm; labels 0/1/255)
       splits/train.txt ...    optional, one scan id per line
@@ -139,7 +141,39 @@ def is_scan_complete(dataset: Path, scan_id: int) -> bool:
     return scan_json_path(folder).is_file() and cloud_path(folder).is_file()
 
 
-def read_scan(scan_folder: Path) -> Scan:
+def scan_roi(meta: dict) -> tuple[float, float, float, float] | None:
+    """The scan's region of interest (x_min, x_max, y_min, y_max), metres, world frame, or None."""
+    roi = meta.get("roi_xy")
+    if roi is None:
+        return None
+    if len(roi) != 4 or not (roi[1] > roi[0] and roi[3] > roi[2]):
+        raise InputError(f"scan roi_xy must be [x_min, x_max, y_min, y_max] with max > min, got {roi}")
+    return tuple(float(v) for v in roi)
+
+
+def crop_to_roi(scan: Scan) -> Scan:
+    """Points outside the scan's roi_xy become missing (NaN) with label IGNORE; a scan without one is unchanged."""
+    roi = scan_roi(scan.meta)
+    if roi is None:
+        return scan
+    x, y = scan.points[..., 0], scan.points[..., 1]
+    with np.errstate(invalid="ignore"):
+        outside = ~((x >= roi[0]) & (x <= roi[1]) & (y >= roi[2]) & (y <= roi[3]))
+    if not outside.any():
+        return scan
+    points = scan.points.copy()
+    points[outside] = np.nan
+    labels = None
+    if scan.labels is not None:
+        labels = scan.labels.copy()
+        labels[outside] = IGNORE
+    return Scan(points=points, labels=labels, semantic=scan.semantic, instances=scan.instances, meta=scan.meta,
+                name=scan.name)
+
+
+def read_scan(scan_folder: Path, *, apply_roi: bool = True) -> Scan:
+    """One scan. With apply_roi (the default for training and evaluation), points outside the scan's
+    roi_xy are missing; apply_roi=False gives the file's content unchanged (for tools that rewrite it)."""
     scan_folder = Path(scan_folder)
     meta_path, npz_path = scan_json_path(scan_folder), cloud_path(scan_folder)
     if not meta_path.is_file() or not npz_path.is_file():
@@ -152,8 +186,9 @@ def read_scan(scan_folder: Path) -> Scan:
         raise InputError(f"scan {scan_folder} is damaged ({error}); delete it and regenerate")
     if "points" not in arrays:
         raise InputError(f"{npz_path} must hold an array 'points'")
-    return Scan(points=arrays["points"], labels=arrays.get("labels"), semantic=arrays.get("semantic"),
+    scan = Scan(points=arrays["points"], labels=arrays.get("labels"), semantic=arrays.get("semantic"),
                 instances=arrays.get("instances"), meta=meta, name=scan_folder.name)
+    return crop_to_roi(scan) if apply_roi else scan
 
 
 def list_scan_dirs(dataset: Path) -> list[Path]:

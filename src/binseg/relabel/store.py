@@ -124,7 +124,7 @@ class DatasetStore:
         from binseg.projection import cloud_to_depth, labels_to_cells
 
         folder = self.folder(name)
-        scan = read_scan(folder)
+        scan = read_scan(folder, apply_roi=False)  # it rewrites the points: keep them all
         points = scan.flat_points
         record, map_source = None, "labels"
         for source in ("manual", "auto"):

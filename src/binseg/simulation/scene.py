@@ -37,6 +37,16 @@ def _version() -> str:
     return __version__
 
 
+#: Floor shown around the bin in the region of interest, metres.
+ROI_MARGIN = 0.03
+
+
+def bin_roi_xy(bin: Bin, margin: float = ROI_MARGIN) -> list[float]:
+    """[x_min, x_max, y_min, y_max] of the bin's outer footprint plus margin, metres, world frame."""
+    half_x, half_y = bin.outer_half_xy
+    return [round(-half_x - margin, 6), round(half_x + margin, 6), round(-half_y - margin, 6), round(half_y + margin, 6)]
+
+
 def check_part_fits(bin: Bin, part: Workpiece) -> None:
     """Refuse a part that cannot lie in the bin: its middle extent must fit the bin's shorter side, and
     its longest extent the floor diagonal."""
@@ -213,5 +223,8 @@ def _scan_meta(bin: Bin, workpiece, parts: list[Workpiece], poses: list[np.ndarr
         "seed": int(seed),
         "scan_in_scene": index,
         "semantic_classes": {"0": "none", "1": "floor", "2": "bin", "3": "workpiece"},
+        # The bin's outer footprint plus a margin: training and evaluation look only at the bin, as a
+        # real cell crops its scans to the bin, instead of spending frame pixels on the floor around it.
+        "roi_xy": bin_roi_xy(bin),
         "binseg_version": _version(),
     }
