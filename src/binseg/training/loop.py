@@ -117,7 +117,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     train_set = frames.FrameDataset(train_paths, augmentation=augmentation, crop_size=config.crop_size,
                                     seed=config.seed)
     val_set = frames.FrameDataset(val_paths)
-    loader_options = dict(num_workers=config.num_workers, persistent_workers=config.num_workers > 0)
+    # Workers are re-forked each epoch (not persistent) so they see the dataset's new epoch: fresh augmentation.
+    loader_options = dict(num_workers=config.num_workers, persistent_workers=False)
     train_loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True,
                                                drop_last=len(train_set) > config.batch_size, **loader_options)
     val_loader = torch.utils.data.DataLoader(val_set, batch_size=config.batch_size, **loader_options)
