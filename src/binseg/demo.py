@@ -18,8 +18,12 @@ def _fresh_scan(seed: int):
     workpieces = list(list_workpieces())
     bin_name = str(rng.choice(bins))
     workpiece = str(rng.choice(workpieces))
+    from binseg.io.layout import crop_to_roi
+
     scans = simulate_scene(bin=bin_name, workpiece=workpiece, noise="phoxi", seed=seed, scans_per_scene=1)
-    return scans[-1], bin_name, workpiece
+    # A cell crops its scans to the bin; so does the simulator's region of interest (the floor around the
+    # bin becomes missing points, labelled background).
+    return crop_to_roi(scans[-1]), bin_name, workpiece
 
 
 def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, backend: str = "torch") -> int:
