@@ -63,4 +63,8 @@ class SegmentationModule(L.LightningModule):
             self.log(name, float(np.nan_to_num(value)), prog_bar=name == "val_mean_iou", sync_dist=False)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        optimizer = torch.optim.Adam(self.model.parameters(), lr=self.learning_rate)
+        # Halve the step when validation stalls: a time-boxed CPU run has no known epoch count for a
+        # cosine schedule, and a constant step leaves the noisy late epochs where the best model is picked.
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, mode="min", factor=0.5, patience=4)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "monitor": "val_loss"}}
