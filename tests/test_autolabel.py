@@ -100,16 +100,18 @@ def test_smooth_heights_is_a_per_cell_median_on_world_aligned_cells():
     assert np.isnan(smooth_heights(np.full((2, 3), np.nan), cell_size=0.001)).all()
 
 
-def test_smoothing_recovers_thin_parts_under_sensor_noise():
-    # 4 mm plates, 1.5 mm height noise in the filled and the empty scans: point by point, the plates'
-    # points often lie within d_max of a noisy empty point; cell medians separate them again.
+def test_smoothing_the_reference_recovers_thin_parts_under_sensor_noise():
+    # 4 mm plates, 1 mm height noise in the filled and the empty scans: point by point, a plate point
+    # often lies within d_max of one of the many noisy empty points around it; a reference smoothed to
+    # its cell medians leaves only the filled point's own noise.
     scene = dict(bin_size=(0.12, 0.1), part_size=(0.04, 0.03), num_parts=2, spacing=0.001, dropout=0.05,
-                 noise_std=0.0015)
+                 noise_std=0.001)
     filled = make_toy_scene(seed=5, **scene)
     empties = [make_toy_scene(seed=s, **{**scene, "num_parts": 0}).points for s in (6, 7)]
-    raw = label_by_difference(filled.points, build_reference(empties, cell_size=0.003), d_max=0.002)
+    raw = label_by_difference(filled.points, build_reference(empties, cell_size=0.003), d_max=0.0025,
+                              check_neighbours=True)
     smoothed = label_by_difference(filled.points, build_reference(empties, cell_size=0.003, smoothing=0.003),
-                                   d_max=0.002)
+                                   d_max=0.0025, check_neighbours=True)
     raw_iou = label_agreement(raw, filled.labels)["mean_iou"]
     smoothed_iou = label_agreement(smoothed, filled.labels)["mean_iou"]
     assert raw_iou < 0.75 and smoothed_iou > 0.9, (raw_iou, smoothed_iou)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from binseg._checks import InputError
-from binseg.autolabel.closing import close_labels, label_depth_map
+from binseg.autolabel.closing import close_labels, label_depth_map, open_labels
 from binseg.projection import cloud_to_depth, fit_grid
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE
 
@@ -38,6 +38,23 @@ def test_closing_bridges_a_one_cell_crack_but_not_a_wide_one():
     np.testing.assert_array_equal(close_labels(wide, kernel=1), wide)
 
 
+def test_opening_removes_specks_and_thin_lines_but_keeps_parts():
+    labels = np.zeros((9, 10), np.uint8)
+    labels[2:6, 2:6] = WORKPIECE   # a 4 x 4 part: kept
+    labels[8, 0] = WORKPIECE       # a speck on the edge: removed (the edge is padded with background)
+    labels[0, 3:9] = WORKPIECE     # a one-cell line (flying pixels along a rim): removed
+    labels[7, 7] = IGNORE
+    labels[:4, 9] = WORKPIECE      # a part 1 cell wide against the edge: removed
+    expected = np.zeros_like(labels)
+    expected[2:6, 2:6] = WORKPIECE
+    expected[7, 7] = IGNORE
+    np.testing.assert_array_equal(open_labels(labels, kernel=3), expected)
+    np.testing.assert_array_equal(open_labels(labels, kernel=1), labels)
+    edge_part = np.zeros((6, 6), np.uint8)
+    edge_part[:, :3] = WORKPIECE   # a part 3 cells wide touching the edge: kept whole
+    np.testing.assert_array_equal(open_labels(edge_part, kernel=3), edge_part)
+
+
 def test_label_depth_map_puts_closed_cell_labels_on_all_points():
     # A 10 x 10 mm floor at z=0 (one point per 1 mm cell) with a 4 x 4 mm part at z=5 mm whose middle
     # point was called background; plus a point below the part and a NaN row.
@@ -66,6 +83,8 @@ def test_bad_input():
         close_labels(np.zeros((3, 3), np.uint8), kernel=2)
     with pytest.raises(InputError, match="closing kernel must be an odd integer >= 1, got True"):
         close_labels(np.zeros((3, 3), np.uint8), kernel=True)
+    with pytest.raises(InputError, match="opening kernel must be an odd integer >= 1, got 0"):
+        open_labels(np.zeros((3, 3), np.uint8), kernel=0)
     with pytest.raises(InputError, match=r"cell labels must be a \(rows, cols\) array, got shape \(3,\)"):
         close_labels(np.zeros(3, np.uint8), kernel=3)
     with pytest.raises(InputError, match=r"point labels must have shape \(2,\), got \(3,\)"):

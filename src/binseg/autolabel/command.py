@@ -64,7 +64,7 @@ def config_from_args(args):
         changes["d_max"] = args.d_max / 1000
     if args.smoothing is not None:
         changes["smoothing"] = args.smoothing / 1000
-    for name in ("check_neighbours", "closing_kernel", "bin_id"):
+    for name in ("check_neighbours", "closing_kernel", "opening_kernel", "bin_id"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     return replace(AutolabelConfig(), **changes)
@@ -122,12 +122,14 @@ def register(subparsers) -> None:
     group.add_argument("--d-max", type=float, default=None, metavar="MM",
                        help="largest distance to an empty-bin point for background, millimetres")
     group.add_argument("--smoothing", type=float, default=None, metavar="MM",
-                       help="median of heights per cell of this size before the comparison, millimetres "
-                            "(0 = the paper's rule on raw points)")
+                       help="median of the empty-bin heights per cell of this size before the comparison, "
+                            "millimetres (0 = the paper's rule on raw points)")
     group.add_argument("--neighbours", dest="check_neighbours", action=argparse.BooleanOptionalAction,
                        default=None, help="also search the 8 neighbouring cells")
     group.add_argument("--closing-kernel", type=int, default=None, metavar="K",
                        help="side of the closing square, cells (odd; 1 = no closing)")
+    group.add_argument("--opening-kernel", type=int, default=None, metavar="K",
+                       help="side of the opening square after the closing, cells (odd; 1 = no opening)")
     group.add_argument("--bin-id", default=None, help="name of the bin position (folder under empty_bins/)")
     add_input_arguments(parser)
     add_preprocess_arguments(parser)

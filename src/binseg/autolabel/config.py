@@ -15,18 +15,19 @@ class AutolabelConfig:
     d_max : largest 3-D distance from a filled point to an empty-bin point of its cell for it to be
         background, metres.
     check_neighbours : also look for empty-bin points in the 8 neighbouring cells.
-    smoothing : cell size of the per-cell median of heights applied to empty and filled scans before
-        equation 2, metres; 0 = the paper's rule on raw points (right for a low-noise sensor).
+    smoothing : cell size of the per-cell median of heights applied to the merged empty-bin scans before
+        equation 2, metres; 0 = the paper's rule on raw points.
     closing_kernel : side of the square of the morphological closing of the labelled depth map, cells
-        (odd; 1 = no closing).
+        (odd; 1 = no closing). opening_kernel : the same for the opening that follows (not in the paper).
     bin_id : name of the bin position the empty scans show (folder under empty_bins/).
     """
 
     cell_size: float = 0.003
-    d_max: float = 0.002
+    d_max: float = 0.0025
     check_neighbours: bool = True
-    smoothing: float = 0.0
+    smoothing: float = 0.003
     closing_kernel: int = 3
+    opening_kernel: int = 3
     bin_id: str = "bin0"
 
     def __post_init__(self) -> None:

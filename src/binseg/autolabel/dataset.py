@@ -73,6 +73,7 @@ def autolabel_points(points: np.ndarray, reference: EmptyReference, *, name: str
     labelled = label_depth_map(points, difference, pixel_size=preprocess.pixel_size,
                                pixel_size_rule=preprocess.pixel_size_rule, frame_size=preprocess.frame_size,
                                fill_kernel=preprocess.fill_kernel, closing_kernel=config.closing_kernel,
+                               opening_kernel=config.opening_kernel,
                                roi=preprocess.roi)
     return AutoLabels(difference_labels=difference, labelled_map=labelled,
                       unreferenced=unreferenced_fraction(points, reference))

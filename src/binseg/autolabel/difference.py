@@ -33,8 +33,8 @@ class EmptyReference:
     grid : the XY grid of cell size s_gc (metres) over the reference (plus a margin of 2 cells).
     has_points : (rows, cols) bool — cells that hold at least one reference point.
     num_scans : how many empty scans were merged.
-    smoothing : cell size of smooth_heights applied to the reference and to every filled scan before
-        equation 2, metres; 0 = the paper's rule on the raw points.
+    smoothing : cell size of smooth_heights applied to the merged reference before equation 2, metres;
+        0 = the paper's rule on the raw points.
 
     The search space moves each point by (col, row) * _CELL_SEPARATION in x and y, so two points of
     different cells are always farther apart than any accepted d_max while two points of one cell keep
@@ -113,8 +113,10 @@ def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float, smoothi
 
     empty_clouds : list of (N_i, 3) float ndarrays — metres, world frame, z up; NaN rows are dropped.
     cell_size : s_gc, metres.
-    smoothing : 0, or the cell size (metres) of smooth_heights, applied to the merged reference here and
-        to each filled scan by label_by_difference.
+    smoothing : 0, or the cell size (metres) of smooth_heights applied to the merged reference. With a
+        noisy sensor, equation 2 on raw points takes the minimum distance over many noisy empty-bin points
+        and so calls a thin part background; a denoised reference surface keeps only the filled scan's
+        own noise (the filled scan itself stays raw, so part edges stay sharp).
 
     >>> ref = build_reference([np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])], cell_size=0.002)
     >>> ref.num_points, ref.grid.shape, int(ref.has_points.sum())
@@ -150,8 +152,7 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
     """Equation 2: label each filled point BACKGROUND if an empty-bin point of its cell is within d_max.
 
     filled_points : (N, 3) float ndarray — metres, the reference's world frame, z up; NaN rows allowed.
-    reference : the merged empty-bin scans (build_reference), whose grid cell size is s_gc; with
-        reference.smoothing the filled heights are smoothed the same way first.
+    reference : the merged empty-bin scans (build_reference), whose grid cell size is s_gc.
     d_max : metres, 3-D Euclidean distance.
     check_neighbours : also accept empty-bin points of the 8 neighbouring cells, so a point near a cell
         border is not called workpiece only because its own cell's reference points lie across it.
@@ -170,8 +171,6 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
         raise TypeError(f"reference must be an EmptyReference, got {type(reference).__name__}; "
                         "build it with build_reference(empty_clouds, cell_size=...)")
     d_max = _check_length(d_max, "d_max", MAX_D_MAX)
-    if reference.smoothing:
-        filled_points = smooth_heights(filled_points, cell_size=reference.smoothing)
     labels = np.full(len(filled_points), IGNORE, dtype=np.uint8)
     finite = np.flatnonzero(np.isfinite(filled_points).all(axis=1))
     labels[finite] = WORKPIECE
@@ -196,9 +195,8 @@ def smooth_heights(points: np.ndarray, *, cell_size: float) -> np.ndarray:
     """Replace each point's z by the median z of the points in its XY cell (size cell_size, metres).
 
     points : (N, 3) float ndarray — metres, z up; NaN rows stay NaN. Returns a new (N, 3) float32 array
-    with x and y unchanged. A sensor whose depth noise is comparable to the part thickness (the PhoXi
-    model at 2.4 m: 2 mm) makes equation 2 call thin parts background point by point; the median of a
-    cell's points keeps a part's top surface and cuts the noise (see docs/LABELLING.md for the figures).
+    with x and y unchanged. Used on the merged empty-bin scans: the median of a cell's points is the bin's
+    surface there, with the sensor noise cut (see docs/LABELLING.md for the figures).
 
     >>> smooth_heights(np.array([[0, 0, 0.0], [0.001, 0, 3.0], [0.002, 0, 1.0], [0.05, 0, 7.0]]),
     ...                cell_size=0.01)[:, 2].tolist()
