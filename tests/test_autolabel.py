@@ -54,15 +54,17 @@ def test_part_in_bin_gets_exactly_its_points():
     assert (np.abs(wall_distance) < 0.002).all()
 
 
-@pytest.mark.parametrize("neighbours", [False, True])
-def test_matches_brute_force(rng, neighbours):
+# d_max <= s_gc with neighbours takes the one-query path, d_max > s_gc the nine-query one.
+@pytest.mark.parametrize("neighbours, cell_size, d_max", [(False, 0.003, 0.002), (True, 0.003, 0.002),
+                                                          (False, 0.002, 0.003), (True, 0.002, 0.003)])
+def test_matches_brute_force(rng, neighbours, cell_size, d_max):
     empty = np.c_[rng.uniform(0, 0.02, (300, 2)), rng.normal(0, 0.001, 300)]
     filled = np.c_[rng.uniform(-0.002, 0.022, (200, 2)), rng.normal(0, 0.003, 200)]
     filled[5] = np.nan
-    reference = build_reference([empty], cell_size=0.003)
-    labels = label_by_difference(filled, reference, d_max=0.002, check_neighbours=neighbours)
+    reference = build_reference([empty], cell_size=cell_size)
+    labels = label_by_difference(filled, reference, d_max=d_max, check_neighbours=neighbours)
     origin = np.array(reference.grid.origin_xy)
-    expected = _brute_force(filled, empty, 0.003, 0.002, origin, neighbours)
+    expected = _brute_force(filled, empty, cell_size, d_max, origin, neighbours)
     np.testing.assert_array_equal(labels, expected)
     assert labels[5] == IGNORE and (labels == BACKGROUND).sum() > 20 and (labels == WORKPIECE).sum() > 20
 

@@ -7,7 +7,7 @@ of it, else WORKPIECE. Clouds are z-up, metres, one world frame shared by the em
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -48,6 +48,16 @@ class EmptyReference:
     num_scans: int
     smoothing: float
     _tree: object
+    _searched: np.ndarray | None = None
+    _cache: dict = field(default_factory=dict)
+
+    def _plain_tree(self):
+        """A KD-tree of the (smoothed) reference points as they are, built on first use."""
+        if "plain" not in self._cache:
+            from scipy.spatial import cKDTree
+
+            self._cache["plain"] = cKDTree(self._searched, leafsize=32, balanced_tree=False, compact_nodes=False)
+        return self._cache["plain"]
 
     @property
     def cell_size(self) -> float:
@@ -144,7 +154,8 @@ def build_reference(empty_clouds: list[np.ndarray], *, cell_size: float, smoothi
     tree = cKDTree(_search_points(searched, row, col), leafsize=32, balanced_tree=False,
                    compact_nodes=False)
     return EmptyReference(points=points, grid=grid, has_points=has_points.reshape(grid.shape),
-                          num_scans=len(empty_clouds), smoothing=smoothing, _tree=tree)
+                          num_scans=len(empty_clouds), smoothing=smoothing, _tree=tree,
+                          _searched=np.asarray(searched, dtype=np.float64))
 
 
 def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *, d_max: float,
@@ -177,9 +188,15 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
     flat, row, col = _row_col(reference.grid, filled_points[finite])
     inside = flat >= 0
     points, row, col, index = filled_points[finite][inside], row[inside], col[inside], finite[inside]
+    is_background = np.zeros(len(points), dtype=bool)
+    if check_neighbours and d_max <= reference.cell_size:
+        # Any empty point within d_max <= s_gc lies in the point's own cell or one of the 8 around it, so
+        # the rule with neighbours is a plain radius test: one query instead of nine, same labels.
+        distance, _ = reference._plain_tree().query(points, k=1, distance_upper_bound=d_max, workers=workers)
+        labels[index[np.isfinite(distance)]] = BACKGROUND
+        return labels
     shifts = [(0, 0)] + ([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
                          if check_neighbours else [])
-    is_background = np.zeros(len(points), dtype=bool)
     for d_row, d_col in shifts:
         todo = ~is_background
         # The query point is moved as if it lay in the neighbour cell: its offset to that cell's
