@@ -208,16 +208,23 @@ def label_by_difference(filled_points: np.ndarray, reference: EmptyReference, *,
     return labels
 
 
-def smooth_heights(points: np.ndarray, *, cell_size: float) -> np.ndarray:
-    """Replace each point's z by the median z of the points in its XY cell (size cell_size, metres).
+#: A cell whose middle 80 % of heights spread over more than this is not a flat surface (a wall seen at
+#: an angle, a step) and keeps its raw heights in smooth_heights: a median there would move the surface.
+#: 6 mm holds the noise of a structured-light sensor at 2-3 m (sigma up to about 2 mm) on a flat floor.
+MAX_FLAT_SPREAD = 0.006
+
+
+def smooth_heights(points: np.ndarray, *, cell_size: float, max_spread: float = MAX_FLAT_SPREAD) -> np.ndarray:
+    """Replace each point's z by the median z of the points in its XY cell (size cell_size, metres), in
+    cells that are flat: whose 10th to 90th percentile heights lie within max_spread (metres).
 
     points : (N, 3) float ndarray — metres, z up; NaN rows stay NaN. Returns a new (N, 3) float32 array
     with x and y unchanged. Used on the merged empty-bin scans: the median of a cell's points is the bin's
     surface there, with the sensor noise cut (see docs/LABELLING.md for the figures).
 
-    >>> smooth_heights(np.array([[0, 0, 0.0], [0.001, 0, 3.0], [0.002, 0, 1.0], [0.05, 0, 7.0]]),
-    ...                cell_size=0.01)[:, 2].tolist()
-    [1.0, 1.0, 1.0, 7.0]
+    >>> smooth_heights(np.array([[0, 0, 0.0], [0.001, 0, 0.003], [0.002, 0, 0.001], [0.05, 0, 0.007],
+    ...                          [0.1, 0, 0.0], [0.1, 0, 0.02]]), cell_size=0.01)[:, 2].astype(float).round(3).tolist()
+    [0.001, 0.001, 0.001, 0.007, 0.0, 0.02]
     """
     points = _check_points(points, "points")
     cell_size = _check_length(cell_size, "smoothing cell size", MAX_CELL_SIZE)
@@ -225,22 +232,26 @@ def smooth_heights(points: np.ndarray, *, cell_size: float) -> np.ndarray:
     finite = np.flatnonzero(np.isfinite(out).all(axis=1))
     if len(finite) == 0:
         return out
-    # Cells on multiples of cell_size in the world frame, so the empty and the filled scans of a bin are
-    # smoothed over the very same cells.
+    # Cells on multiples of cell_size in the world frame, so that every empty scan of a bin is smoothed
+    # over the very same cells.
     low = np.floor(out[finite, :2].min(axis=0) / cell_size) * cell_size
     cells = np.floor((out[finite, :2].max(axis=0) - low) / cell_size + 0.5).astype(np.int64) + 1
     grid = Grid(origin_xy=(float(low[0]), float(low[1])), pixel_size=cell_size, shape=(int(cells[1]), int(cells[0])))
     cell = grid.cells_of(out[finite])
     z = out[finite, 2]
-    # Sorting by (cell, z) puts every cell's heights in order; the middle one of each run is its median.
+    # Sorting by (cell, z) puts every cell's heights in order: its median and percentiles are positions.
     order = np.lexsort((z, cell))
-    sorted_cell = cell[order]
+    sorted_cell, sorted_z = cell[order], z[order]
     starts = np.flatnonzero(np.r_[True, sorted_cell[1:] != sorted_cell[:-1]])
     counts = np.diff(np.r_[starts, len(order)])
-    medians = z[order[starts + (counts - 1) // 2]]
-    smoothed = np.empty_like(z)
-    smoothed[order] = np.repeat(medians, counts)
-    out[finite, 2] = smoothed
+    medians = sorted_z[starts + (counts - 1) // 2]
+    spread = sorted_z[starts + (9 * (counts - 1) + 9) // 10] - sorted_z[starts + (counts - 1) // 10]
+    flat = np.repeat(spread <= max_spread, counts)
+    smoothed = sorted_z.copy()
+    smoothed[flat] = np.repeat(medians, counts)[flat]
+    result = np.empty_like(z)
+    result[order] = smoothed
+    out[finite, 2] = result
     return out
 
 
