@@ -34,8 +34,8 @@ fi
 
 if [[ $STEP == train || $STEP == all ]]; then
   "$BINSEG" train "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
-    --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
-    --epochs "${EPOCHS:-60}" --max-minutes "${MINUTES:-35}" --batch-size 8 --lr 2e-3 --seed 0
+    --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 \
+    --epochs "${EPOCHS:-300}" --max-minutes "${MINUTES:-40}" --batch-size 12 --lr 2e-3 --seed 0 --no-progress
   mkdir -p src/binseg/models
   cp "$DATA/run/best.pt" src/binseg/models/default.pt
 fi
