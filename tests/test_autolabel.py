@@ -7,7 +7,7 @@ import pytest
 
 from binseg._checks import InputError
 from binseg.autolabel import (build_reference, check_alignment, label_by_difference, merge_clouds,
-                              smooth_heights, unreferenced_fraction, xy_overlap)
+                              remove_isolated, smooth_heights, unreferenced_fraction, xy_overlap)
 from binseg.autolabel.dataset import label_agreement
 from binseg.synthetic import make_toy_scene
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE
@@ -117,6 +117,27 @@ def test_smoothing_the_reference_recovers_thin_parts_under_sensor_noise():
     raw_iou = label_agreement(raw, filled.labels)["mean_iou"]
     smoothed_iou = label_agreement(smoothed, filled.labels)["mean_iou"]
     assert raw_iou < 0.75 and smoothed_iou > 0.9, (raw_iou, smoothed_iou)
+
+
+def test_remove_isolated_turns_flying_pixels_into_background(rng):
+    # A 10 x 10 plate of workpiece points 1 mm apart, two lone workpiece points (a flying pixel 20 mm above
+    # the plate, one beside it) and a background point next to the plate.
+    x, y = np.meshgrid(np.arange(10) * 0.001, np.arange(10) * 0.001)
+    plate = np.c_[x.ravel(), y.ravel(), np.full(100, 0.004)]
+    points = np.vstack([plate, [[0.005, 0.005, 0.024], [0.03, 0.0, 0.004], [0.011, 0.0, 0.0], [np.nan] * 3]])
+    labels = np.r_[np.ones(100), [WORKPIECE, WORKPIECE, BACKGROUND, IGNORE]].astype(np.uint8)
+    out = remove_isolated(points, labels, radius=0.005, min_neighbours=3)
+    np.testing.assert_array_equal(out, np.r_[np.ones(100), [BACKGROUND, BACKGROUND, BACKGROUND, IGNORE]])
+    # A plate corner has 3 neighbours within 1.5 mm: kept with 3, removed when 4 are needed.
+    corners = remove_isolated(points, labels, radius=0.0015, min_neighbours=4)[:100].reshape(10, 10)
+    assert corners[0, 0] == BACKGROUND and corners[0, 1] == WORKPIECE and corners.sum() == 96
+    np.testing.assert_array_equal(remove_isolated(points, labels, radius=0.005, min_neighbours=0), labels)
+    none = remove_isolated(points, np.zeros(len(points), np.uint8), radius=0.005, min_neighbours=3)
+    assert not none.any()
+    with pytest.raises(InputError, match="min neighbours must be a non-negative integer, got 1.5"):
+        remove_isolated(points, labels, radius=0.005, min_neighbours=1.5)
+    with pytest.raises(InputError, match=r"labels must have shape \(104,\), got \(3,\)"):
+        remove_isolated(points, labels[:3], radius=0.005, min_neighbours=3)
 
 
 def test_merge_drops_nan_and_counts_scans():

@@ -70,8 +70,8 @@ def test_dataset_input_reports_agreement_with_its_labels(scans, tmp_path, capsys
     assert re.search(r"mean IoU vs the inputs' labels 9\d\.\d\d% -> 100\.00% after closing", printed), printed
     info = json.loads((out / "dataset.json").read_text())
     assert info["autolabel"] == {"cell_size": 0.003, "d_max": 0.0025, "check_neighbours": False,
-                                 "smoothing": 0.0, "closing_kernel": 1, "opening_kernel": 3,
-                                 "bin_id": "left"}
+                                 "smoothing": 0.0, "isolated_radius": 0.005, "min_neighbours": 3,
+                                 "closing_kernel": 1, "opening_kernel": 3, "bin_id": "left"}
     assert empty_bin_cloud_path(out, "left").is_file()
 
 
@@ -111,6 +111,10 @@ def test_bad_input(scans, tmp_path, capsys):
            match="closing kernel must be")
     _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--opening-kernel", "-1",
            match="opening kernel must be")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--min-neighbours", "-1",
+           match="min neighbours must be a non-negative integer")
+    _fails(capsys, "--empty", empty, "--filled", filled, "--out", out, "--isolated-radius", "0",
+           match="isolation radius must be a positive length")
     assert not out.exists() and not [p for p in tmp_path.iterdir() if ".partial" in p.name]
     with pytest.raises(SystemExit) as exit_info:
         _run("--filled", filled, "--out", out)

@@ -5,7 +5,8 @@ dataset.py: a labelled dataset in the project layout; command.py: `binseg autola
 """
 
 from binseg.autolabel.difference import (EmptyReference, build_reference, check_alignment, label_by_difference,
-                                         merge_clouds, smooth_heights, unreferenced_fraction, xy_overlap)
+                                         merge_clouds, remove_isolated, smooth_heights, unreferenced_fraction,
+                                         xy_overlap)
 
-__all__ = ["EmptyReference", "build_reference", "check_alignment", "label_by_difference", "merge_clouds", "smooth_heights",
+__all__ = ["EmptyReference", "build_reference", "check_alignment", "label_by_difference", "merge_clouds", "remove_isolated", "smooth_heights",
            "unreferenced_fraction", "xy_overlap"]

@@ -64,7 +64,9 @@ def config_from_args(args):
         changes["d_max"] = args.d_max / 1000
     if args.smoothing is not None:
         changes["smoothing"] = args.smoothing / 1000
-    for name in ("check_neighbours", "closing_kernel", "opening_kernel", "bin_id"):
+    if args.isolated_radius is not None:
+        changes["isolated_radius"] = args.isolated_radius / 1000
+    for name in ("check_neighbours", "min_neighbours", "closing_kernel", "opening_kernel", "bin_id"):
         if getattr(args, name) is not None:
             changes[name] = getattr(args, name)
     return replace(AutolabelConfig(), **changes)
@@ -126,6 +128,11 @@ def register(subparsers) -> None:
                             "millimetres (0 = the paper's rule on raw points)")
     group.add_argument("--neighbours", dest="check_neighbours", action=argparse.BooleanOptionalAction,
                        default=None, help="also search the 8 neighbouring cells")
+    group.add_argument("--isolated-radius", type=float, default=None, metavar="MM",
+                       help="radius of the isolated-point test, millimetres")
+    group.add_argument("--min-neighbours", type=int, default=None, metavar="N",
+                       help="a workpiece point with fewer workpiece points within the radius becomes background "
+                            "(0 = off)")
     group.add_argument("--closing-kernel", type=int, default=None, metavar="K",
                        help="side of the closing square, cells (odd; 1 = no closing)")
     group.add_argument("--opening-kernel", type=int, default=None, metavar="K",

@@ -17,6 +17,8 @@ class AutolabelConfig:
     check_neighbours : also look for empty-bin points in the 8 neighbouring cells.
     smoothing : cell size of the per-cell median of heights applied to the merged empty-bin scans before
         equation 2, metres; 0 = the paper's rule on raw points.
+    isolated_radius, min_neighbours : a workpiece point with fewer than min_neighbours workpiece points
+        within isolated_radius (metres) becomes background (flying pixels); min_neighbours 0 = off.
     closing_kernel : side of the square of the morphological closing of the labelled depth map, cells
         (odd; 1 = no closing). opening_kernel : the same for the opening that follows (not in the paper).
     bin_id : name of the bin position the empty scans show (folder under empty_bins/).
@@ -26,6 +28,8 @@ class AutolabelConfig:
     d_max: float = 0.0025
     check_neighbours: bool = True
     smoothing: float = 0.003
+    isolated_radius: float = 0.005
+    min_neighbours: int = 3
     closing_kernel: int = 3
     opening_kernel: int = 3
     bin_id: str = "bin0"

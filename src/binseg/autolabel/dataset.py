@@ -20,7 +20,7 @@ from binseg._checks import InputError
 from binseg.autolabel.closing import LabelledMap, label_depth_map
 from binseg.autolabel.config import AutolabelConfig
 from binseg.autolabel.difference import (EmptyReference, check_alignment, label_by_difference,
-                                         unreferenced_fraction)
+                                         remove_isolated, unreferenced_fraction)
 from binseg.autolabel.files import LabelMapRecord, empty_bin_cloud_path, label_map_path, write_label_map
 from binseg.config import PreprocessConfig
 from binseg.io.atomic import atomic_write_npz
@@ -52,7 +52,7 @@ class InputScan:
 
 @dataclass(frozen=True, eq=False)
 class AutoLabels:
-    """difference_labels : (N,) uint8 from equation 2. labelled_map : Section III-C's depth map, whose
+    """difference_labels : (N,) uint8 from equation 2 and remove_isolated. labelled_map : Section III-C's depth map, whose
     point_labels (N,) are the final labels. unreferenced : fraction of points in cells without empty-bin points."""
 
     difference_labels: np.ndarray
@@ -66,9 +66,12 @@ class AutoLabels:
 
 def autolabel_points(points: np.ndarray, reference: EmptyReference, *, name: str, config: AutolabelConfig,
                      preprocess: PreprocessConfig) -> AutoLabels:
-    """Equation 2, the alignment check, then the closed labelled depth map, for one (N, 3) cloud."""
+    """Equation 2, removal of isolated workpiece points, the alignment check, then the labelled depth map
+    with closing and opening, for one (N, 3) cloud."""
     difference = label_by_difference(points, reference, d_max=config.d_max,
                                      check_neighbours=config.check_neighbours)
+    difference = remove_isolated(points, difference, radius=config.isolated_radius,
+                                 min_neighbours=config.min_neighbours)
     check_alignment(name, points, difference, reference)
     labelled = label_depth_map(points, difference, pixel_size=preprocess.pixel_size,
                                pixel_size_rule=preprocess.pixel_size_rule, frame_size=preprocess.frame_size,

@@ -255,6 +255,41 @@ def smooth_heights(points: np.ndarray, *, cell_size: float, max_spread: float = 
     return out
 
 
+def remove_isolated(points: np.ndarray, labels: np.ndarray, *, radius: float, min_neighbours: int,
+                    workers: int = -1) -> np.ndarray:
+    """Turn WORKPIECE points with fewer than min_neighbours other WORKPIECE points within radius (3-D,
+    metres) into BACKGROUND: flying pixels and noise spikes of the filled scan, which equation 2 calls
+    workpiece since no empty-bin point is near them. Not in the paper; see docs/LABELLING.md.
+
+    points : (N, 3) float ndarray — metres; labels : (N,) uint8. min_neighbours 0 returns a copy.
+    Returns a new (N,) uint8 array.
+
+    >>> pts = np.array([[0, 0, 0], [0.001, 0, 0], [0, 0.001, 0], [0.5, 0, 0]], float)
+    >>> remove_isolated(pts, np.ones(4, np.uint8), radius=0.005, min_neighbours=2).tolist()
+    [1, 1, 1, 0]
+    """
+    from scipy.spatial import cKDTree
+
+    points = _check_points(points, "points")
+    labels = np.asarray(labels)
+    if labels.shape != (len(points),):
+        raise InputError(f"labels must have shape ({len(points)},), got {labels.shape}")
+    if isinstance(min_neighbours, bool) or int(min_neighbours) != min_neighbours or min_neighbours < 0:
+        raise InputError(f"min neighbours must be a non-negative integer, got {min_neighbours!r}")
+    out = labels.astype(np.uint8, copy=True)
+    if min_neighbours == 0:
+        return out
+    radius = _check_length(radius, "isolation radius", MAX_CELL_SIZE)
+    workpiece = np.flatnonzero(out == WORKPIECE)
+    if len(workpiece) == 0:
+        return out
+    tree = cKDTree(points[workpiece])
+    # Each point counts itself, hence the + 1.
+    counts = tree.query_ball_point(points[workpiece], radius, return_length=True, workers=workers)
+    out[workpiece[counts < int(min_neighbours) + 1]] = BACKGROUND
+    return out
+
+
 def unreferenced_fraction(filled_points: np.ndarray, reference: EmptyReference) -> float:
     """Fraction of the finite filled points whose cell holds no empty-bin point (or lies off the grid).
 
