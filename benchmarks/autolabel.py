@@ -4,13 +4,14 @@ Speed: a 300k-point filled scan against a 1M-point merged reference (KD-tree bui
 scan), as a ratio to a sort-by-cell numpy scheme that checks every (point, reference point) pair of a cell.
 Quality: simulated bins (binseg.simulation, PhoXi noise model) scanned empty several times and filled at
 four fill levels; per-point mean IoU (background and workpiece) of the labels against the simulator's truth,
-of equation 2 alone ("raw") and after the labelled depth map with closing and opening ("map"), over a sweep
-of the empty-bin smoothing, s_gc, d_max, neighbouring cells and the opening kernel.
+of the point labels (equation 2, then the isolated-point filter) and after the labelled depth map with
+closing and opening ("map"), over a sweep of the empty-bin smoothing, s_gc, d_max, neighbouring cells, the
+isolated-point filter and the opening kernel.
 
     .venv/bin/python benchmarks/autolabel.py                 # both parts (a few minutes on 2 cores)
     .venv/bin/python benchmarks/autolabel.py --part speed
     .venv/bin/python benchmarks/autolabel.py --part quality --noise phoxi --smoothings 0 \\
-        --cell-sizes 2 3 5 --d-maxes 1 1.5 2 2.5 --neighbours false true --openings 1
+        --cell-sizes 2 3 5 --d-maxes 1 1.5 2 2.5 --neighbours false true --openings 1 --min-neighbours 0
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import time
 
 import numpy as np
 
-from binseg.autolabel import build_reference, label_by_difference
+from binseg.autolabel import build_reference, label_by_difference, remove_isolated
 from binseg.autolabel.closing import label_depth_map
 from binseg.autolabel.config import AutolabelConfig
 from binseg.autolabel.dataset import label_agreement
@@ -113,10 +114,12 @@ def quality(args) -> None:
         for smoothing_mm, cell_mm in itertools.product(args.smoothings, args.cell_sizes):
             reference = build_reference(empties, cell_size=cell_mm / 1000, smoothing=smoothing_mm / 1000)
             for d_mm, neighbours in itertools.product(args.d_maxes, args.neighbours):
-                results = {opening: ([], []) for opening in args.openings}
+                results = {(isolated, opening): ([], []) for isolated in args.min_neighbours for opening in args.openings}
                 for _, points, truth in filled:
-                    labels = label_by_difference(points, reference, d_max=d_mm / 1000, check_neighbours=neighbours)
-                    for opening, (before, after) in results.items():
+                    difference = label_by_difference(points, reference, d_max=d_mm / 1000, check_neighbours=neighbours)
+                    for (isolated, opening), (before, after) in results.items():
+                        labels = remove_isolated(points, difference, radius=defaults.isolated_radius,
+                                                 min_neighbours=isolated)
                         mapped = label_depth_map(points, labels, pixel_size=preprocess.pixel_size,
                                                  pixel_size_rule=preprocess.pixel_size_rule,
                                                  frame_size=preprocess.frame_size, fill_kernel=preprocess.fill_kernel,
@@ -124,19 +127,21 @@ def quality(args) -> None:
                                                  opening_kernel=opening).point_labels
                         before.append(label_agreement(labels, truth)["mean_iou"])
                         after.append(label_agreement(mapped, truth)["mean_iou"])
-                for opening, (before, after) in results.items():
-                    rows.append((smoothing_mm, cell_mm, d_mm, neighbours, opening, float(np.mean(before)),
+                for (isolated, opening), (before, after) in results.items():
+                    rows.append((smoothing_mm, cell_mm, d_mm, neighbours, isolated, opening, float(np.mean(before)),
                                  float(np.mean(after)), float(np.min(after))))
-        print(f"{'smooth mm':>9} {'s_gc mm':>8} {'d_max mm':>9} {'neighbours':>10} {'opening':>8} {'mIoU raw':>9} "
-              f"{'mIoU map':>9} {'worst scan':>11}")
-        for smoothing_mm, cell_mm, d_mm, neighbours, opening, before, after, worst in rows:
-            print(f"{smoothing_mm:9g} {cell_mm:8g} {d_mm:9g} {str(neighbours):>10} {opening:8d} {before:9.2%} "
-                  f"{after:9.2%} {worst:11.2%}")
-        best = max(rows, key=lambda row: row[6])
+        print(f"| smoothing mm | s_gc mm | d_max mm | neighbours | min neighbours | opening | mIoU points | "
+              f"mIoU map | worst scan |\n|---|---|---|---|---|---|---|---|---|")
+        for smoothing_mm, cell_mm, d_mm, neighbours, isolated, opening, before, after, worst in rows:
+            print(f"| {smoothing_mm:g} | {cell_mm:g} | {d_mm:g} | {neighbours} | {isolated} | {opening} | {before:.2%} | "
+                  f"{after:.2%} | {worst:.2%} |")
+        best = max(rows, key=lambda row: row[7])
         print(f"best ({noise}): smoothing {best[0]:g} mm, s_gc {best[1]:g} mm, d_max {best[2]:g} mm, neighbours "
-              f"{best[3]}, opening {best[4]}: {best[5]:.2%} raw -> {best[6]:.2%} mean IoU after the map step")
+              f"{best[3]}, min neighbours {best[4]}, opening {best[5]}: {best[6]:.2%} on points -> {best[7]:.2%} "
+              "mean IoU after the map step")
     print(f"defaults (AutolabelConfig): smoothing {defaults.smoothing * 1e3:g} mm, s_gc {defaults.cell_size * 1e3:g} mm, "
-          f"d_max {defaults.d_max * 1e3:g} mm, neighbours {defaults.check_neighbours}, closing {defaults.closing_kernel}, "
+          f"d_max {defaults.d_max * 1e3:g} mm, neighbours {defaults.check_neighbours}, isolated: fewer than "
+          f"{defaults.min_neighbours} within {defaults.isolated_radius * 1e3:g} mm, closing {defaults.closing_kernel}, "
           f"opening {defaults.opening_kernel}")
 
 
@@ -149,11 +154,13 @@ def main() -> None:
     parser.add_argument("--bin", default="euro_quarter")
     parser.add_argument("--workpieces", nargs="+", default=["plate_holes", "l_bracket", "flange"])
     parser.add_argument("--noise", nargs="+", default=["phoxi", "ideal"], help="simulator noise models")
-    parser.add_argument("--smoothings", type=float, nargs="+", default=[0.0, 2.0, 3.0],
+    parser.add_argument("--smoothings", type=float, nargs="+", default=[0.0, 3.0],
                         help="cells of the empty-bin smoothing, mm (0 = none)")
     parser.add_argument("--cell-sizes", type=float, nargs="+", default=[3.0], help="s_gc values, mm")
     parser.add_argument("--d-maxes", type=float, nargs="+", default=[2.0, 2.5, 3.0], help="d_max values, mm")
     parser.add_argument("--openings", type=int, nargs="+", default=[1, 3], help="opening kernels (1 = none)")
+    parser.add_argument("--min-neighbours", type=int, nargs="+", default=[0, 3],
+                        help="isolated-point thresholds (0 = none)")
     parser.add_argument("--neighbours", type=lambda v: v.lower() in ("1", "true", "yes"), nargs="+",
                         default=[True], help="check the neighbouring cells (true/false; several to compare)")
     args = parser.parse_args()
