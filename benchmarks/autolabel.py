@@ -10,6 +10,7 @@ isolated-point filter and the opening kernel.
 
     .venv/bin/python benchmarks/autolabel.py                 # both parts (a few minutes on 2 cores)
     .venv/bin/python benchmarks/autolabel.py --part speed
+    .venv/bin/python benchmarks/autolabel.py --part screenshots --out docs/img   # the editor on a simulated bin
     .venv/bin/python benchmarks/autolabel.py --part quality --noise phoxi --smoothings 0 \\
         --cell-sizes 2 3 5 --d-maxes 1 1.5 2 2.5 --neighbours false true --openings 1 --min-neighbours 0
 """
@@ -145,9 +146,48 @@ def quality(args) -> None:
           f"opening {defaults.opening_kernel}")
 
 
+def screenshots(args) -> None:
+    """The label editor on an automatically labelled simulated bin (docs/img/editor_sim_*.png)."""
+    import tempfile
+    from pathlib import Path
+
+    from playwright.sync_api import sync_playwright
+
+    from binseg.cli import main as binseg_main
+    from binseg.relabel.app import EditorServer
+    from binseg.simulation import simulate_empty_scan, simulate_scene
+
+    work = Path(tempfile.mkdtemp(prefix="binseg-editor-"))
+    empties, filled = [], []
+    for k in range(args.empty_scans):
+        empties.append(work / f"empty_{k}.npy")
+        np.save(empties[-1], simulate_empty_scan(bin=args.bin, seed=1000 + k, resolution=args.resolution).points)
+    for index, scan in enumerate(simulate_scene(bin=args.bin, workpiece=args.workpieces[0], seed=0,
+                                                resolution=args.resolution)):
+        filled.append(work / f"filled_{index}.npy")
+        np.save(filled[-1], scan.points)
+    binseg_main(["autolabel", "--empty", *map(str, empties), "--filled", *map(str, filled), "--out", str(work / "auto")])
+    launch = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+              "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with EditorServer(work / "auto", port=0) as server, sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path="/usr/bin/chromium", args=launch)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.goto(server.url + "#000001")
+        page.wait_for_function("document.getElementById('status').textContent === 'loaded'", timeout=30000)
+        page.screenshot(path=str(out / "editor_sim_overview.png"))
+        for _ in range(3):
+            page.keyboard.press("+")
+        page.screenshot(path=str(out / "editor_sim_zoomed.png"))
+        browser.close()
+    print(f"screenshots in {out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("speed", "quality", "both"), default="both")
+    parser.add_argument("--part", choices=("speed", "quality", "both", "screenshots"), default="both")
+    parser.add_argument("--out", default="docs/img", help="folder for --part screenshots")
     parser.add_argument("--scenes", type=int, default=3, help="simulated scenes (4 fill levels each)")
     parser.add_argument("--empty-scans", type=int, default=3, help="empty-bin scans merged into the reference")
     parser.add_argument("--resolution", type=int, default=512, help="simulated camera image side, pixels")
@@ -168,6 +208,8 @@ def main() -> None:
         speed()
     if args.part in ("quality", "both"):
         quality(args)
+    if args.part == "screenshots":
+        screenshots(args)
 
 
 if __name__ == "__main__":
