@@ -17,20 +17,8 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io.atomic import atomic_write_npz
+from binseg.io.layout import LABEL_MAP_SOURCES, empty_bin_cloud_path, label_map_path  # noqa: F401 (re-exported)
 from binseg.types import Grid
-
-LABEL_MAP_SOURCES = ("auto", "manual")
-
-
-def empty_bin_cloud_path(dataset: Path, bin_id: str) -> Path:
-    return Path(dataset) / "empty_bins" / bin_id / "cloud.npz"
-
-
-def label_map_path(scan_folder: Path, source: str) -> Path:
-    if source not in LABEL_MAP_SOURCES:
-        raise InputError(f"label map source must be one of {', '.join(LABEL_MAP_SOURCES)}, got {source!r}")
-    return Path(scan_folder) / f"label_map_{source}.npz"
-
 
 @dataclass(frozen=True, eq=False)
 class LabelMapRecord:

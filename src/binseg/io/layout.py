@@ -14,6 +14,8 @@
                               so training and evaluation see the bin only). Written LAST: a scan folder
                               without scan.json is incomplete and is redone or ignored.
         depth.png, labels.png optional pictures (uint16 camera depth in mm; labels 0/1/255)
+        label_map_auto.npz    auto-labelling's labelled depth map; label_map_manual.npz the corrected one
+      empty_bins/<bin_id>/cloud.npz   merged empty-bin reference of auto-labelling
       splits/train.txt ...    optional, one scan id per line
 
 Also reads the gqcnn/Dex-Net PhoXi example layout (depth_i.npy, segmask_i.png, phoxi.intr, *.tf) as a
@@ -62,6 +64,21 @@ def depth_png_path(scan_folder: Path) -> Path:
 
 def labels_png_path(scan_folder: Path) -> Path:
     return Path(scan_folder) / "labels.png"
+
+
+LABEL_MAP_SOURCES = ("auto", "manual")
+
+
+def empty_bin_cloud_path(dataset: Path, bin_id: str) -> Path:
+    """The merged empty-bin reference of auto-labelling: points (M, 3) float32."""
+    return Path(dataset) / "empty_bins" / bin_id / "cloud.npz"
+
+
+def label_map_path(scan_folder: Path, source: str) -> Path:
+    """A scan's labelled depth map: 'auto' (auto-labelling, kept when corrected) or 'manual' (label editor)."""
+    if source not in LABEL_MAP_SOURCES:
+        raise InputError(f"label map source must be one of {', '.join(LABEL_MAP_SOURCES)}, got {source!r}")
+    return Path(scan_folder) / f"label_map_{source}.npz"
 
 
 def scan_json_path(scan_folder: Path) -> Path:
