@@ -94,6 +94,41 @@ def test_augmentation_keeps_padding_and_label_values():
     assert crop.shape == (16, 16) and (crop_labels != IGNORE).any()
 
 
+def test_gain_and_tilt_by_hand():
+    frame = np.zeros((4, 4), np.float32)
+    frame[1:3, 1:3] = [[1, 2], [3, 4]]
+    is_grid = frame != 0
+    labels = np.where(is_grid, 1, IGNORE).astype(np.uint8)
+    only_gain = frames.Augmentation(rotate=False, scale=0.0, flip=False, noise_std=0.0, dropout=0.0, gain=1.0)
+    out, out_labels = frames.augment_frame(frame, labels, is_grid, np.random.default_rng(3), only_gain)
+    factor = out[1, 1] / frame[1, 1]
+    assert 0.5 <= factor <= 2.0 and np.allclose(out, frame * factor) and np.array_equal(out_labels, labels)
+    only_tilt = frames.Augmentation(rotate=False, scale=0.0, flip=False, noise_std=0.0, dropout=0.0, tilt=0.5)
+    out, _ = frames.augment_frame(frame, labels, is_grid, np.random.default_rng(4), only_tilt)
+    added = out - frame
+    assert (added[~is_grid] == 0).all()
+    # A plane: equal steps along rows and along columns (ramp step 2 / 4 = 0.5 per pixel, slopes <= 0.5).
+    assert added[2, 1] - added[1, 1] == pytest.approx(added[2, 2] - added[1, 2], abs=1e-6)
+    assert added[1, 2] - added[1, 1] == pytest.approx(added[2, 2] - added[2, 1], abs=1e-6)
+    assert abs(added[1, 2] - added[1, 1]) <= 0.25 + 1e-6
+
+
+def test_context_variation_crops_wider_and_has_its_own_cache_identity(tmp_path):
+    points = np.array([[[0.0, 0.0, 0.1], [0.12, 0.0, 0.0]], [[0.5, 0.0, 0.0], [0.0, 0.05, 0.2]]], np.float32)
+    write_dataset_info(tmp_path, {"name": "ctx"})
+    write_scan(tmp_path, 0, Scan(points=points, labels=np.array([[1, 0], [0, 1]], np.uint8),
+                                 meta={"roi_xy": [-0.1, 0.1, -0.1, 0.1]}))
+    (source,) = frames.list_scan_sources([tmp_path])
+    assert np.isnan(source.read().points[0, 1]).all()  # 0.12 m lies outside the roi
+    margins = {}
+    for seed in range(20):
+        (varied,) = frames.vary_context([source], seed=seed, margins=(0.0, 0.15, None))
+        scan = varied.read()
+        margins[varied.identity] = (np.isfinite(scan.points[..., 0]).sum())
+    # roi only: 2 points; +15 cm: 3 (0.12 m comes in); the whole view: all 4. Three cache identities.
+    assert sorted(margins.values()) == [2, 3, 4]
+
+
 def test_losses():
     logits = torch.tensor([[2.0, 0.0], [0.0, 2.0], [0.0, 0.0], [5.0, -5.0]])
     target = torch.tensor([0, 1, 1, IGNORE])

@@ -168,11 +168,13 @@ def scan_roi(meta: dict) -> tuple[float, float, float, float] | None:
     return tuple(float(v) for v in roi)
 
 
-def crop_to_roi(scan: Scan) -> Scan:
-    """Points outside the scan's roi_xy become missing (NaN) with label IGNORE; a scan without one is unchanged."""
+def crop_to_roi(scan: Scan, *, margin: float = 0.0) -> Scan:
+    """Points outside the scan's roi_xy (grown by margin metres) become missing (NaN) with label IGNORE;
+    a scan without roi_xy is unchanged."""
     roi = scan_roi(scan.meta)
     if roi is None:
         return scan
+    roi = (roi[0] - margin, roi[1] + margin, roi[2] - margin, roi[3] + margin)
     x, y = scan.points[..., 0], scan.points[..., 1]
     with np.errstate(invalid="ignore"):
         outside = ~((x >= roi[0]) & (x <= roi[1]) & (y >= roi[2]) & (y <= roi[3]))

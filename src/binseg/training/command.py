@@ -27,7 +27,7 @@ def _devices(text: str):
 
 #: CLI flag -> TrainConfig field, for the options that are passed only when given (defaults live there).
 _TRAIN_OPTIONS = ("arch", "epochs", "batch_size", "learning_rate", "loss", "val_fraction", "split_file", "seed",
-                  "crop_size", "scale", "noise_std", "dropout", "patch_pixels", "max_minutes", "cache_dir",
+                  "crop_size", "scale", "noise_std", "dropout", "gain", "tilt", "patch_pixels", "max_minutes", "cache_dir",
                   "pretrained_backbone", "accelerator", "devices", "num_nodes", "strategy", "num_workers",
                   "num_threads")
 
@@ -43,6 +43,7 @@ def _run_train(args) -> int:
         options["hyper"].setdefault("channels" if args.arch == "pcnn" else "base_channels", args.base_channels)
     options["resume"] = args.resume
     options["augment"] = not args.no_augment
+    options["context"] = not args.no_context
     options["progress"] = not args.no_progress
     # Training's own default frame is small (CPU real-time); the paper's 800 is one flag away.
     preprocess = preprocess_config_from_args(args, base=PreprocessConfig(**_TRAIN_PREPROCESS))
@@ -122,6 +123,13 @@ def register(subparsers) -> None:
     data.add_argument("--scale", type=float, default=None, help="largest relative scaling (default 0.1)")
     data.add_argument("--noise-std", type=float, default=None, help="largest depth noise, standardized units")
     data.add_argument("--dropout", type=float, default=None, help="largest fraction of pixels replaced as holes")
+    data.add_argument("--gain", type=float, default=None,
+                      help="heights scaled by up to 1 +- gain (log-uniform; default 0.5)")
+    data.add_argument("--tilt", type=float, default=None,
+                      help="largest plane added to the heights, standardized units centre to edge (default 0.3)")
+    data.add_argument("--no-context", action="store_true",
+                      help="train on each scan's roi only (default: a quarter +15 cm of floor, a quarter the "
+                           "whole view)")
     data.add_argument("--patch-pixels", type=int, default=None, help="pcnn: patches drawn per batch (default 1024)")
     data.add_argument("--cache-dir", type=Path, default=None, help="frame cache (default ~/.cache/binseg/frames)")
     run = parser.add_argument_group("run")

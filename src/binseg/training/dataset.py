@@ -36,6 +36,7 @@ class ScanSource:
     key: str
     identity: str
     read: Callable[[], layout.Scan]
+    folder: Path | None = None  # the scan folder of a binseg dataset; None for scans read at listing time
 
 
 def list_scan_sources(datasets: list[Path]) -> list[ScanSource]:
@@ -62,8 +63,33 @@ def list_scan_sources(datasets: list[Path]) -> list[ScanSource]:
             stat = layout.cloud_path(folder).stat()
             identity = f"{folder.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
             sources.append(ScanSource(f"{dataset.name}/{folder.name}", identity,
-                                      (lambda folder=folder: layout.read_scan(folder))))
+                                      (lambda folder=folder: layout.read_scan(folder)), folder))
     return sources
+
+
+#: Floor shown around the bin in training scans, metres beyond the scan's roi_xy (None: the whole view).
+#: Half the scans keep the roi itself, as validation and evaluation do; the rest teach the network that a
+#: wide floor around the bin (a table, the cell floor) is background too, as in uncropped real scans.
+CONTEXT_MARGINS = (0.0, 0.0, 0.15, None)
+
+
+def vary_context(sources: list[ScanSource], *, seed: int = 0,
+                 margins: tuple = CONTEXT_MARGINS) -> list[ScanSource]:
+    """The same scans, each cropped to its roi_xy grown by a margin drawn (seeded) from margins."""
+    rng = np.random.default_rng(seed)
+    varied = []
+    for source in sources:
+        margin = margins[int(rng.integers(len(margins)))]
+        if margin == 0.0 or source.folder is None:
+            varied.append(source)
+            continue
+
+        def read(folder=source.folder, margin=margin):
+            scan = layout.read_scan(folder, apply_roi=False)
+            return scan if margin is None else layout.crop_to_roi(scan, margin=margin)
+
+        varied.append(ScanSource(source.key, f"{source.identity}:context={margin}", read, source.folder))
+    return varied
 
 
 def split_sources(sources: list[ScanSource], *, val_fraction: float = 0.1, seed: int = 0,
@@ -142,9 +168,15 @@ class Augmentation:
     flip: bool = True
     noise_std: float = 0.02
     dropout: float = 0.02
+    #: heights times a log-uniform factor in [1 / (1 + gain), 1 + gain]: a real cell's walls, table and
+    #: parts give another height spread than the simulated bins, so standardization differs.
+    gain: float = 0.0
+    #: a plane added to the heights, at most this many standardized units from frame centre to edge: real
+    #: bins stand tilted in the world frame (the PhoXi scans: 2.4 %, about 0.2 std across the bin).
+    tilt: float = 0.0
 
 
-NO_AUGMENTATION = Augmentation(rotate=False, scale=0.0, flip=False, noise_std=0.0, dropout=0.0)
+NO_AUGMENTATION = Augmentation(rotate=False, scale=0.0, flip=False, noise_std=0.0, dropout=0.0, gain=0.0, tilt=0.0)
 
 
 def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
@@ -161,6 +193,12 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
         frame[holes] = cv2.medianBlur(frame, 5)[holes]
     if augmentation.noise_std > 0:
         frame += (rng.normal(0, rng.uniform(0, augmentation.noise_std), frame.shape) * is_grid).astype(np.float32)
+    if augmentation.gain > 0:
+        frame *= np.float32(np.exp(rng.uniform(-1, 1) * np.log1p(augmentation.gain)))
+    if augmentation.tilt > 0:
+        ramp = (np.arange(size, dtype=np.float32) - (size - 1) / 2) / (size / 2)
+        slope_row, slope_col = rng.uniform(-augmentation.tilt, augmentation.tilt, size=2).astype(np.float32)
+        frame += (slope_row * ramp[:, None] + slope_col * ramp[None, :]) * is_grid
     angle = rng.uniform(-180, 180) if augmentation.rotate else 0.0
     scale = rng.uniform(1 - augmentation.scale, 1 + augmentation.scale) if augmentation.scale > 0 else 1.0
     if angle != 0.0 or scale != 1.0:

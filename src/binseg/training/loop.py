@@ -26,6 +26,8 @@ class TrainConfig:
     arch, hyper : the network (binseg.network.build); hyper defaults are the builder's.
     crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
     augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
+    gain, tilt : height augmentation (see training.dataset.Augmentation).
+    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
     max_minutes : stop after this wall time (the best checkpoint so far is kept).
     cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
     resume : continue from <out>/checkpoints/last.ckpt when it exists.
@@ -46,6 +48,9 @@ class TrainConfig:
     scale: float = 0.1
     noise_std: float = 0.02
     dropout: float = 0.02
+    gain: float = 0.5
+    tilt: float = 0.3
+    context: bool = True
     patch_pixels: int = 1024
     max_minutes: float | None = None
     cache_dir: Path | None = None
@@ -108,11 +113,14 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     sources = frames.list_scan_sources([Path(d) for d in data])
     train_sources, val_sources = frames.split_sources(sources, val_fraction=config.val_fraction, seed=config.seed,
                                                       split_file=config.split_file)
+    if config.context:
+        train_sources = frames.vary_context(train_sources, seed=config.seed)
     train_paths = frames.prepare_frames(train_sources, preprocess, config.cache_dir, progress=config.progress,
                                         description="training scans")
     val_paths = frames.prepare_frames(val_sources, preprocess, config.cache_dir, progress=config.progress,
                                       description="validation scans")
-    augmentation = (frames.Augmentation(scale=config.scale, noise_std=config.noise_std, dropout=config.dropout)
+    augmentation = (frames.Augmentation(scale=config.scale, noise_std=config.noise_std, dropout=config.dropout,
+                                        gain=config.gain, tilt=config.tilt)
                     if config.augment else frames.NO_AUGMENTATION)
     train_set = frames.FrameDataset(train_paths, augmentation=augmentation, crop_size=config.crop_size,
                                     seed=config.seed)
