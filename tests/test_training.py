@@ -210,3 +210,24 @@ def test_patchwise_baseline_trains(toy_data, tmp_path):
                  hyper={"patch_size": 9, "channels": 4}, epochs=2, batch_size=3, learning_rate=1e-3,
                  patch_pixels=256, cache_dir=tmp_path / "cache", progress=False, augment=False)
     assert load_checkpoint(best, arch="pcnn").hyper["patch_size"] == 9
+
+
+def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
+    from binseg.network.build import create_model
+    from binseg.network.checkpoint import load_checkpoint, save_checkpoint
+    from binseg.training import train
+
+    torch.manual_seed(5)
+    start = create_model("unet", base_channels=4, levels=2)
+    save_checkpoint(tmp_path / "start.pt", start, arch="unet", hyper={"base_channels": 4, "levels": 2},
+                    preprocess=PREPROCESS)
+    options = dict(data=[toy_data[0]], preprocess=PREPROCESS, cache_dir=tmp_path / "c", progress=False,
+                   epochs=1, batch_size=8, learning_rate=1e-12, init_from=tmp_path / "start.pt",
+                   augment=False, context=False)
+    best = train(out=tmp_path / "run", hyper={"base_channels": 4, "levels": 2}, **options)
+    trained = load_checkpoint(best).model.state_dict()
+    for name, tensor in start.state_dict().items():
+        if tensor.is_floating_point() and "running" not in name:  # BatchNorm statistics do move
+            assert torch.allclose(trained[name], tensor, atol=1e-6), name
+    with pytest.raises(InputError, match="has hyperparameters"):
+        train(out=tmp_path / "other", hyper={"base_channels": 8, "levels": 2}, **options)

@@ -28,7 +28,7 @@ def _devices(text: str):
 #: CLI flag -> TrainConfig field, for the options that are passed only when given (defaults live there).
 _TRAIN_OPTIONS = ("arch", "epochs", "batch_size", "learning_rate", "loss", "val_fraction", "split_file", "seed",
                   "crop_size", "scale", "noise_std", "dropout", "gain", "tilt", "patch_pixels", "max_minutes", "cache_dir",
-                  "pretrained_backbone", "accelerator", "devices", "num_nodes", "strategy", "num_workers",
+                  "pretrained_backbone", "init_from", "accelerator", "devices", "num_nodes", "strategy", "num_workers",
                   "num_threads")
 
 
@@ -106,6 +106,9 @@ def register(subparsers) -> None:
                        help="shortcut for --hyper base_channels=N (unet; channels for pcnn)")
     model.add_argument("--pretrained-backbone", type=Path, default=None, metavar="FILE",
                        help="fcn8s: torchvision vgg16 ImageNet weights (.pth) to start from; never downloaded")
+    model.add_argument("--init-from", type=Path, default=None, metavar="MODEL.pt",
+                       help="start from this binseg checkpoint's weights (fine-tune, e.g. the shipped model on "
+                            "your cell's scans); same arch and hyperparameters")
     optimisation = parser.add_argument_group("optimisation (defaults: the paper's)")
     optimisation.add_argument("--epochs", type=int, default=None, help="maximum epochs (default 350)")
     optimisation.add_argument("--max-minutes", type=float, default=None, help="stop after this wall time")

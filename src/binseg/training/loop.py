@@ -29,6 +29,8 @@ class TrainConfig:
     gain, tilt : height augmentation (see training.dataset.Augmentation).
     context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
     max_minutes : stop after this wall time (the best checkpoint so far is kept).
+    init_from : a binseg checkpoint whose weights start the run (fine-tuning, e.g. the shipped model on a
+        cell's own auto-labelled scans); its arch and hyperparameters must match.
     cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
     resume : continue from <out>/checkpoints/last.ckpt when it exists.
     accelerator, devices, num_nodes, strategy : Lightning Trainer device flags.
@@ -56,6 +58,7 @@ class TrainConfig:
     cache_dir: Path | None = None
     resume: bool = False
     pretrained_backbone: Path | None = None
+    init_from: Path | None = None
     accelerator: str = "auto"
     devices: str | int = "auto"
     num_nodes: int = 1
@@ -139,6 +142,14 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
         from binseg.network.fcn8s import load_vgg16_backbone
 
         load_vgg16_backbone(module.model, config.pretrained_backbone)
+    if config.init_from is not None:
+        from binseg.network.checkpoint import load_checkpoint
+
+        start = load_checkpoint(Path(config.init_from), arch=config.arch)
+        if start.hyper != hyper:
+            raise InputError(f"--init-from {config.init_from} has hyperparameters {start.hyper}, this run "
+                             f"{hyper}; pass the same --base-channels / --hyper")
+        module.model.load_state_dict(start.model.state_dict())
 
     checkpoints = out / "checkpoints"
     last_ckpt = checkpoints / "last.ckpt"
