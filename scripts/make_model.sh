@@ -33,11 +33,16 @@ if [[ $STEP == data || $STEP == all ]]; then
 fi
 
 if [[ $STEP == train || $STEP == all ]]; then
+  # Stage 1: the bins as simulated (cropped to the bin), plain augmentation, 40 minutes.
   "$BINSEG" train "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
-    --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 \
+    --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context --gain 0 --tilt 0 \
     --epochs "${EPOCHS:-300}" --max-minutes "${MINUTES:-40}" --batch-size 12 --lr 2e-3 --seed 0 --no-progress
+  # Stage 2: fine-tune for real scans: floor around the bin, tilted bins, other height spreads.
+  "$BINSEG" train "$DATA"/train/* --out "$DATA/run2" --arch unet --base-channels 8 --init-from "$DATA/run/best.pt" \
+    --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 \
+    --epochs "${EPOCHS:-300}" --max-minutes "${MINUTES2:-30}" --batch-size 12 --lr 5e-4 --seed 1 --no-progress
   mkdir -p src/binseg/models
-  cp "$DATA/run/best.pt" src/binseg/models/default.pt
+  cp "$DATA/run2/best.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
