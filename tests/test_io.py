@@ -199,3 +199,12 @@ def test_scan_roi_makes_outside_points_missing(tmp_path):
     write_scan(tmp_path, 1, Scan(points=points, labels=labels, meta={"roi_xy": [0.2, -0.2, 0, 1]}))
     with pytest.raises(InputError, match="roi_xy must be"):
         read_scan(tmp_path / "scans" / "000001")
+
+
+def test_atomic_writes_leave_no_temp_file_and_usual_permissions(tmp_path):
+    from binseg.io import atomic
+
+    path = atomic.atomic_write_bytes(tmp_path / "a" / "file.bin", b"123")
+    assert path.read_bytes() == b"123"
+    assert [p.name for p in path.parent.iterdir()] == ["file.bin"]
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~atomic._UMASK  # as open() would make it, not 0600

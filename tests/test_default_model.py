@@ -1,0 +1,48 @@
+"""The shipped default model, checked for real: it segments a fresh simulated scan far above chance."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from binseg.evaluation.metrics import confusion_matrix, mean_iou  # noqa: E402
+from binseg.io.layout import crop_to_roi  # noqa: E402
+from binseg.segment import DEFAULT_MODEL, Segmenter  # noqa: E402
+from binseg.types import IGNORE  # noqa: E402
+
+#: docs/MODEL.md measures about 96 % mean IoU on held-out simulated scans; this scan (384 pixels, one
+#: seed) measured 94.6 % with the stage-1 model; the threshold leaves a margin for retrained models.
+MIN_MEAN_IOU = 0.85
+
+
+@pytest.fixture(scope="module")
+def scan():
+    from binseg.simulation import simulate_scene
+
+    scans = simulate_scene(bin="euro_quarter", workpiece="plate_holes", num_parts=25, noise="phoxi", seed=2024,
+                           scans_per_scene=1, resolution=384)
+    return crop_to_roi(scans[-1])
+
+
+def test_default_model_is_shipped_and_self_describing():
+    assert DEFAULT_MODEL.is_file(), "the default model must ship inside the package (make model)"
+    segmenter = Segmenter.load()
+    assert segmenter.info["arch"] in ("unet", "fcn8s")
+    assert segmenter.preprocess_config.frame_size % 32 == 0
+
+
+def test_default_model_segments_a_fresh_simulated_scan(scan):
+    labels = Segmenter.load()(scan.points)
+    truth = scan.labels.reshape(-1)
+    measured = truth != IGNORE
+    score = mean_iou(confusion_matrix(labels.reshape(-1)[measured], truth[measured]))
+    chance = mean_iou(confusion_matrix(np.zeros(measured.sum(), np.uint8), truth[measured]))
+    assert score > MIN_MEAN_IOU > chance + 0.3
+
+
+def test_backends_agree_on_the_shipped_model(scan):
+    pytest.importorskip("onnxruntime")
+    torch_labels = Segmenter.load(backend="torch")(scan.points)
+    onnx_labels = Segmenter.load(backend="onnx")(scan.points)
+    assert (torch_labels == onnx_labels).mean() > 0.9995
