@@ -152,7 +152,7 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
                          timings_ms: dict) -> dict[str, bytes | dict | np.ndarray]:
     """Everything one scan writes, in memory, so nothing is written before all of it is ready."""
     from binseg.io.clouds import ply_bytes
-    from binseg.pictures import encode_png, overlay_labels
+    from binseg.pictures import encode_png, for_display, overlay_labels
     from binseg.pipeline import split_cloud
 
     flat_labels = result.labels.reshape(-1)
@@ -175,7 +175,7 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
         "background.ply": ply_bytes(background),
         "labels.npy": result.labels.astype(np.uint8),
         "mask.png": encode_png(result.cell_mask.astype(np.uint8)[::-1] * 255),
-        "overlay.png": encode_png(overlay_labels(result.prepared.filled, result.cell_mask)),
+        "overlay.png": encode_png(for_display(overlay_labels(result.prepared.filled, result.cell_mask))),
         "report.json": report,
     }
 

@@ -20,7 +20,10 @@ def _fresh_scan(seed: int):
     workpiece = str(rng.choice(workpieces))
     from binseg.io.layout import crop_to_roi
 
-    scans = simulate_scene(bin=bin_name, workpiece=workpiece, noise="phoxi", seed=seed, scans_per_scene=1)
+    # 30-70 parts: a realistic fill that settles in seconds (a full bin of small parts takes a minute).
+    num_parts = int(rng.integers(30, 71))
+    scans = simulate_scene(bin=bin_name, workpiece=workpiece, num_parts=num_parts, noise="phoxi", seed=seed,
+                           scans_per_scene=1)
     # A cell crops its scans to the bin; so does the simulator's region of interest (the floor around the
     # bin becomes missing points, labelled background).
     return crop_to_roi(scans[-1]), bin_name, workpiece
@@ -29,7 +32,7 @@ def _fresh_scan(seed: int):
 def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, backend: str = "torch") -> int:
     from binseg.commands import segmentation_outputs, write_outputs
     from binseg.evaluation.metrics import confusion_matrix, iou_per_class, mean_iou
-    from binseg.pictures import overlay_labels, side_by_side, write_png
+    from binseg.pictures import for_display, overlay_labels, side_by_side, write_png
     from binseg.segment import Segmenter
 
     seed = int(np.random.SeedSequence().entropy % 1_000_000) if seed is None else seed
@@ -60,10 +63,10 @@ def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, b
 
     labelled = preprocess(PointCloud(scan.points.reshape(-1, 3), labels=truth), segmenter.preprocess_config)
     write_png(out / "truth_vs_prediction.png",
-              side_by_side([overlay_labels(labelled.filled, labelled.cell_labels == WORKPIECE),
-                            overlay_labels(prepared.filled, result.cell_mask)]))
+              for_display(side_by_side([overlay_labels(labelled.filled, labelled.cell_labels == WORKPIECE),
+                                        overlay_labels(prepared.filled, result.cell_mask)])))
     print(f"mean IoU against the simulator's exact labels: {mean_iou(point_confusion):.2%} "
           f"(background {iou[0]:.2%}, workpiece {iou[1]:.2%}) over {measured.sum()} measured points")
     print("time per stage (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
-    print(f"wrote {', '.join(sorted(outputs))} and truth_vs_prediction.png to {out}")
+    print(f"wrote {', '.join(sorted(outputs))} and truth_vs_prediction.png (left: truth, right: binseg) to {out}")
     return 0

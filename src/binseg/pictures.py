@@ -55,6 +55,14 @@ def overlay_labels(depth: np.ndarray, labels: np.ndarray, *, alpha: float = 0.45
     return out[::-1].copy() if flip_y else out
 
 
+def for_display(image: np.ndarray, *, min_side: int = 600) -> np.ndarray:
+    """Enlarge a small picture by a whole factor (nearest neighbour: every cell stays a crisp square)."""
+    factor = max(1, int(np.ceil(min_side / max(image.shape[:2]))))
+    if factor == 1:
+        return image
+    return cv2.resize(image, (image.shape[1] * factor, image.shape[0] * factor), interpolation=cv2.INTER_NEAREST)
+
+
 def side_by_side(images: list[np.ndarray], *, gap: int = 4) -> np.ndarray:
     height = max(image.shape[0] for image in images)
     padded = [np.pad(image, ((0, height - image.shape[0]), (0, gap), (0, 0))) for image in images]
