@@ -2,8 +2,8 @@
 
 The robot-cell API: load once, call many times on arrays, no file I/O.
 
-    >>> segmenter = Segmenter.load()              # doctest: +SKIP   (the shipped default model)
-    >>> labels = segmenter(points)                # doctest: +SKIP   (N,) or (H, W) uint8, 1 = workpiece
+    segmenter = Segmenter.load()          # the shipped default model
+    labels = segmenter(points)            # (N,) or (H, W) uint8, 1 = workpiece
 
 Thread safety: a Segmenter is read-only after load(); segment() allocates its own arrays, PyTorch inference
 in inference_mode and onnxruntime's InferenceSession.run are safe to call from several threads. Each call
