@@ -49,3 +49,9 @@ class PreprocessConfig:
         if unknown:
             raise InputError(f"unknown preprocessing keys {sorted(unknown)}; expected {sorted(known)}")
         return cls(**record)
+
+
+#: What `binseg train` uses unless told otherwise, and the shipped model's setting: the real-time CPU
+#: network's 256-pixel frames, with the smallest listed pixel size from 2 mm that fits the bin
+#: (docs/NETWORKS.md, docs/MODEL.md). The paper's setting is PreprocessConfig() itself: 800 pixels, 1 mm.
+REALTIME_PREPROCESS = PreprocessConfig(frame_size=256, pixel_size=0.002, pixel_size_rule="auto")

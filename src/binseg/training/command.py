@@ -34,7 +34,7 @@ _TRAIN_OPTIONS = ("arch", "epochs", "batch_size", "learning_rate", "loss", "val_
 
 def _run_train(args) -> int:
     from binseg.commands import preprocess_config_from_args
-    from binseg.config import PreprocessConfig
+    from binseg.config import REALTIME_PREPROCESS
     from binseg.training import train
 
     options = {name: getattr(args, name) for name in _TRAIN_OPTIONS if getattr(args, name) is not None}
@@ -46,11 +46,7 @@ def _run_train(args) -> int:
     options["context"] = not args.no_context
     options["progress"] = not args.no_progress
     # Training's own default frame is small (CPU real-time); the paper's 800 is one flag away.
-    preprocess = preprocess_config_from_args(args, base=PreprocessConfig(**_TRAIN_PREPROCESS))
-    if getattr(args, "pixel_size_rule", None) is not None:  # older core parsers lack this flag
-        from dataclasses import replace
-
-        preprocess = replace(preprocess, pixel_size_rule=args.pixel_size_rule)
+    preprocess = preprocess_config_from_args(args, base=REALTIME_PREPROCESS)
     best = train(data=args.data, out=args.out, preprocess=preprocess, **options)
     from binseg.network.checkpoint import load_checkpoint
 
@@ -60,9 +56,6 @@ def _run_train(args) -> int:
     return 0
 
 
-#: The preprocessing `binseg train` uses unless told otherwise: the recommended real-time setting
-#: (see docs/NETWORKS.md): 256-pixel frames, pixel size chosen to fit the bin.
-_TRAIN_PREPROCESS = {"frame_size": 256, "pixel_size": 0.002, "pixel_size_rule": "auto"}
 
 
 def _run_export(args) -> int:
