@@ -115,3 +115,18 @@ def test_bin_too_large_for_the_frame(tmp_path, tiny_model, capsys):
     err = capsys.readouterr().err
     assert "does not fit" in err and "frame is 64 pixels" in err
     assert not out.exists()
+
+
+def test_exported_onnx_model_segments_like_its_checkpoint(tmp_path, tiny_model, scene, capsys):
+    pytest.importorskip("onnxruntime")
+    onnx_path = tmp_path / "tiny.onnx"
+    assert main(["export", str(tiny_model), "--onnx", str(onnx_path)]) == 0
+    from_onnx = Segmenter.load(onnx_path, backend="onnx")(scene.points)
+    assert (from_onnx == Segmenter.load(tiny_model)(scene.points)).mean() > 0.999
+    np.save(tmp_path / "scan.npy", scene.points)
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--out", str(out)]) == 2
+    assert "use --backend onnx" in capsys.readouterr().err and not out.exists()
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--backend", "onnx",
+                 "--out", str(out)]) == 0
+    assert np.array_equal(np.load(out / "labels.npy"), from_onnx)
