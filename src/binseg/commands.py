@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
 from binseg._checks import InputError
-
-_PREPROCESS_HELP = "see `binseg project --help`"
 
 
 def add_input_arguments(parser: argparse.ArgumentParser) -> None:
@@ -203,7 +200,6 @@ def segment_file(segmenter, path: Path, out: Path, args) -> dict:
     outputs = segmentation_outputs(points, result, input_name=str(path), model_info=segmenter.info,
                                    timings_ms=timings)
     report = outputs["report.json"]
-    timings["write"] = (time.perf_counter() - write_start) * 1e3  # encoding; the disk writes follow
     write_outputs(out, {k: v for k, v in outputs.items() if k != "report.json"})
     timings["write"] = (time.perf_counter() - write_start) * 1e3
     timings["total"] = (time.perf_counter() - start) * 1e3

@@ -33,6 +33,7 @@ def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, b
     from binseg.commands import segmentation_outputs, write_outputs
     from binseg.evaluation.metrics import confusion_matrix, iou_per_class, mean_iou
     from binseg.pictures import for_display, overlay_labels, side_by_side, write_png
+    from binseg.projection import labels_to_cells
     from binseg.segment import Segmenter
 
     seed = int(np.random.SeedSequence().entropy % 1_000_000) if seed is None else seed
@@ -57,13 +58,10 @@ def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, b
                                               "point_iou": {"background": float(iou[0]), "workpiece": float(iou[1])},
                                               "bin": bin_name, "workpiece": workpiece, "seed": seed}
     write_outputs(out, outputs)
-    # Ground truth beside the prediction, for a person.
-    from binseg.pipeline import preprocess
-    from binseg.types import PointCloud
-
-    labelled = preprocess(PointCloud(scan.points.reshape(-1, 3), labels=truth), segmenter.preprocess_config)
+    # Ground truth beside the prediction, for a person (truth on the measured cells; holes show no label).
+    truth_cells = labels_to_cells(truth, prepared.depth_map) == WORKPIECE
     write_png(out / "truth_vs_prediction.png",
-              for_display(side_by_side([overlay_labels(labelled.filled, labelled.cell_labels == WORKPIECE),
+              for_display(side_by_side([overlay_labels(prepared.filled, truth_cells),
                                         overlay_labels(prepared.filled, result.cell_mask)])))
     print(f"mean IoU against the simulator's exact labels: {mean_iou(point_confusion):.2%} "
           f"(background {iou[0]:.2%}, workpiece {iou[1]:.2%}) over {measured.sum()} measured points")

@@ -22,7 +22,8 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
-from binseg.pipeline import Preprocessed, frame_mask_to_labels, preprocess
+from binseg.pipeline import Preprocessed, preprocess
+from binseg.projection import mask_to_labels
 from binseg.types import BACKGROUND, WORKPIECE, PointCloud
 
 #: The model trained by `make model` and shipped inside the package.
@@ -139,8 +140,8 @@ class Segmenter:
         logits = self._predict_logits(prepared.network_input[None, None])[0]
         frame_mask = logits[WORKPIECE] > logits[BACKGROUND]
         back_start = time.perf_counter()
-        labels = frame_mask_to_labels(frame_mask, prepared)
         cell_mask = prepared.framing.from_frame(frame_mask, fill_value=False)
+        labels = mask_to_labels(cell_mask, prepared.depth_map)
         end = time.perf_counter()
         timings = {"project": prepared.timings_ms["project"],
                    "fill": prepared.timings_ms["fill"],

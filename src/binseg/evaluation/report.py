@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from binseg._checks import InputError
-from binseg.evaluation.metrics import confusion_matrix, mean_iou, summarize_confusion
+from binseg.evaluation.metrics import confusion_matrix, summarize_confusion
 from binseg.types import IGNORE, PointCloud
 
 log = logging.getLogger(__name__)
