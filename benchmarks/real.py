@@ -1,0 +1,76 @@
+"""The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
+
+    .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx]
+
+Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
+would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
+left out), so they are what pose estimation sees. Prints one markdown row per scan and the mean over scans.
+The PhoXi scans are a development set: nothing in binseg is fitted to them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def point_confusion(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """2x2 counts [truth, predicted] over the points whose truth is 0 or 1 (IGNORE and others left out)."""
+    keep = truth <= 1
+    return np.bincount(truth[keep].astype(np.int64) * 2 + predicted[keep].astype(np.int64),
+                       minlength=4).reshape(2, 2)
+
+
+def ious(confusion: np.ndarray) -> tuple[float, float]:
+    """(background IoU, workpiece IoU)."""
+    tp = np.diag(confusion).astype(float)
+    union = confusion.sum(0) + confusion.sum(1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        values = np.where(union > 0, tp / union, np.nan)
+    return float(values[0]), float(values[1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
+    parser.add_argument("--backend", default="torch", choices=("torch", "onnx"))
+    args = parser.parse_args()
+    if not args.data.exists():
+        raise SystemExit(f"real scans not found at {args.data}: pass --data DIR (a dataset or a PhoXi folder)")
+
+    from binseg.io.layout import read_dataset_scans
+    from binseg.segment import Segmenter
+
+    segmenter = Segmenter.load(args.model, backend=args.backend)
+    scans = read_dataset_scans(args.data)
+    print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans)\n")
+    print("| scan | points | workpiece share | background IoU | workpiece IoU | mean IoU | ms |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    total = np.zeros((2, 2), dtype=np.int64)
+    per_scan = []
+    for scan in scans:
+        segmenter.segment(scan.points)  # warm-up: the figure below is steady state
+        start = time.perf_counter()
+        labels = segmenter(scan.points)
+        elapsed = (time.perf_counter() - start) * 1e3
+        confusion = point_confusion(labels.reshape(-1), scan.labels.reshape(-1))
+        total += confusion
+        background, workpiece = ious(confusion)
+        per_scan.append((background + workpiece) / 2)
+        share = confusion[1].sum() / confusion.sum()
+        print(f"| {scan.name} | {confusion.sum():,} | {share:.1%} | {background:.2%} | {workpiece:.2%} | "
+              f"{per_scan[-1]:.2%} | {elapsed:.0f} |")
+    background, workpiece = ious(total)
+    print(f"| **all points** | {total.sum():,} | | {background:.2%} | {workpiece:.2%} | "
+          f"**{(background + workpiece) / 2:.2%}** | |")
+    print(f"\nmean over scans of the mean IoU: {np.mean(per_scan):.2%}")
+
+
+if __name__ == "__main__":
+    main()
