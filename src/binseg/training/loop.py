@@ -153,18 +153,21 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
 
     checkpoints = out / "checkpoints"
     last_ckpt = checkpoints / "last.ckpt"
+    resume_from = last_ckpt if config.resume and last_ckpt.is_file() else None
+    if resume_from is not None:
+        # Refused here with a clear message when it is not plain data; Lightning then reads it weights-only too.
+        _read_lightning_checkpoint(resume_from)
+    saver = L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
+                                                mode="min", save_top_k=1, save_last=True)
     trainer = L.Trainer(
         max_epochs=config.epochs, max_time={"minutes": config.max_minutes} if config.max_minutes else None,
         accelerator=config.accelerator, devices=config.devices, num_nodes=config.num_nodes,
         strategy=config.strategy, logger=_loggers(out), enable_progress_bar=config.progress,
-        callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
-                                                       mode="min", save_top_k=1, save_last=True),
-                   _EpochCallback(train_set, out / "curves.png")],
+        callbacks=[saver, _EpochCallback(train_set, out / "curves.png")],
         log_every_n_steps=max(1, min(50, len(train_loader))), num_sanity_val_steps=0,
         enable_model_summary=False)
     try:
-        trainer.fit(module, train_loader, val_loader,
-                    ckpt_path=last_ckpt if config.resume and last_ckpt.is_file() else None)
+        trainer.fit(module, train_loader, val_loader, ckpt_path=resume_from, weights_only=True)
     except (RuntimeError, MemoryError) as error:
         if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
             raise
@@ -178,8 +181,13 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
                          "val_scans": [s.key for s in val_sources],
                          "config": config.to_json(), "epochs_run": trainer.current_epoch,
                          "wall_minutes": round((time.time() - started) / 60, 2)}}
-    best = _export_lightning_checkpoint(checkpoints / "best.ckpt", out / "best.pt", module, hyper, preprocess, meta)
-    _export_lightning_checkpoint(last_ckpt, out / "last.pt", module, hyper, preprocess, meta)
+    if not saver.best_model_path:
+        raise InputError(f"training stopped before its first epoch ended, so there is no model to write; raise "
+                         f"--max-minutes (got {config.max_minutes})")
+    # The files this run's ModelCheckpoint wrote (Lightning names a new one best-v1.ckpt if best.ckpt exists).
+    best = _export_lightning_checkpoint(Path(saver.best_model_path), out / "best.pt", module, hyper, preprocess,
+                                        meta)
+    _export_lightning_checkpoint(Path(saver.last_model_path), out / "last.pt", module, hyper, preprocess, meta)
     from binseg.io.atomic import atomic_write_json
 
     atomic_write_json(out / "train.json", {"preprocess": preprocess.to_json(), "arch": config.arch,
@@ -190,21 +198,35 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
 def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, preprocess: PreprocessConfig,
                                  meta: dict) -> Path:
     """Lightning .ckpt -> binseg checkpoint (weights + everything needed to use them)."""
-    import torch
-
     from binseg.network.build import create_model
     from binseg.network.checkpoint import save_checkpoint
 
     arch = module.hparams["arch"]
     model = create_model(arch, **hyper)
-    record = torch.load(ckpt, map_location="cpu", weights_only=False)  # our own file, written just now
+    record = _read_lightning_checkpoint(ckpt)
     state = {k[len("model."):]: v for k, v in record["state_dict"].items() if k.startswith("model.")}
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError:
+        raise InputError(f"Lightning checkpoint {ckpt} holds weights of another network than this run's "
+                         f"{arch} {hyper}; train into a new --out folder") from None
     callback = next((v for k, v in record.get("callbacks", {}).items() if "ModelCheckpoint" in k), {})
     score = callback.get("best_model_score")
     meta = {**meta, "epoch": record.get("epoch"), "global_step": record.get("global_step"),
             "best_val_loss": None if score is None else float(score)}
     return save_checkpoint(target, model, arch=arch, hyper=hyper, preprocess=preprocess, meta=meta)
+
+
+def _read_lightning_checkpoint(ckpt: Path) -> dict:
+    """A Lightning .ckpt as plain data (weights-only: a planted pickle is refused, never run)."""
+    from binseg.network.torchfile import load_plain_torch_file
+
+    record = load_plain_torch_file(ckpt, what="Lightning checkpoint",
+                                   hint="delete it, or train into a new --out folder")
+    if not isinstance(record, dict) or not isinstance(record.get("state_dict"), dict):
+        raise InputError(f"Lightning checkpoint {ckpt} must hold a state_dict, got a foreign torch file; delete "
+                         "it, or train into a new --out folder")
+    return record
 
 
 def _loggers(out: Path) -> list:

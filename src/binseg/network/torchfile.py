@@ -1,0 +1,26 @@
+"""Reading torch files that binseg did not necessarily write (checkpoints, Lightning .ckpt, backbones) as
+data only: torch's weights-only unpickler, and an error message of our own."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+from binseg._checks import InputError
+
+
+def load_plain_torch_file(path: Path, *, what: str, hint: str):
+    """torch.load(path, weights_only=True) on the CPU; InputError naming `what` and `hint` when it fails.
+
+    A file that needs more than tensors and plain containers is refused, never executed. torch's own text is
+    not passed on: it advises re-running with weights_only=False, which would run the file's code.
+    """
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        reason = "it holds Python objects beyond tensors and plain data, which binseg never loads as they can run code"
+    except Exception as error:  # torch raises RuntimeError, EOFError, OSError... for damaged or foreign bytes
+        reason = f"damaged or not a torch file: {type(error).__name__}"
+    raise InputError(f"{what} {path} is not a readable torch file of weights ({reason}); {hint}")

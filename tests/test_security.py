@@ -1,0 +1,90 @@
+"""Files binseg reads but did not write are data, never code: planted pickles in a run folder must not run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("lightning")
+
+from binseg._checks import InputError  # noqa: E402
+from binseg.config import PreprocessConfig  # noqa: E402
+from binseg.io.layout import Scan, write_dataset_info, write_scan  # noqa: E402
+from binseg.synthetic import make_toy_scene  # noqa: E402
+
+torch.set_num_threads(2)
+PREPROCESS = PreprocessConfig(frame_size=64, pixel_size_rule="fixed")
+TINY = dict(hyper={"base_channels": 4, "levels": 2}, epochs=1, batch_size=3, learning_rate=1e-3, progress=False,
+            augment=False, context=False)
+
+
+class _Planted:
+    """Unpickling this creates the marker file: the stand-in for any code a hostile file would run."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return open, (self.marker, "w")
+
+
+def plant_pickle(path, marker):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": {"model.x": _Planted(marker)}, "epoch": 0}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def toy_data(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("security") / "data"
+    write_dataset_info(folder, {"name": "data", "source": "sim"})
+    for index in range(6):
+        cloud = make_toy_scene(seed=index, bin_size=(0.06, 0.06), wall_height=0.02, wall_thickness=0.003,
+                               num_parts=3, part_size=(0.016, 0.01), dropout=0.1)
+        write_scan(folder, index, Scan(points=cloud.points, labels=cloud.labels, meta={"label_source": "sim"}))
+    return folder
+
+
+def test_the_planted_pickle_would_run_without_weights_only(tmp_path):
+    # The control: the file is a real attack, so the tests below that find no marker mean something.
+    marker = tmp_path / "ran"
+    plant_pickle(tmp_path / "evil.ckpt", marker)
+    torch.load(tmp_path / "evil.ckpt", weights_only=False)
+    assert marker.exists()
+
+
+def test_a_planted_last_ckpt_is_refused_on_resume(toy_data, tmp_path):
+    from binseg.training import train
+
+    marker = tmp_path / "ran"
+    plant_pickle(tmp_path / "run" / "checkpoints" / "last.ckpt", marker)
+    with pytest.raises(InputError, match="Lightning checkpoint .*last.ckpt is not a readable torch file") as error:
+        train(data=[toy_data], out=tmp_path / "run", preprocess=PREPROCESS, cache_dir=tmp_path / "c", resume=True,
+              **TINY)
+    assert "weights_only" not in str(error.value) and "never loads" in str(error.value)
+    assert not marker.exists()
+    assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_a_planted_best_ckpt_is_never_run(toy_data, tmp_path):
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.training import train
+
+    run = tmp_path / "run"
+    train(data=[toy_data], out=run, preprocess=PREPROCESS, cache_dir=tmp_path / "c", **TINY)
+    marker = tmp_path / "ran"
+    plant_pickle(run / "checkpoints" / "best.ckpt", marker)
+    # Resuming restores ModelCheckpoint's state, which names best.ckpt; a best score of -1 (no cross-entropy is
+    # that low) keeps the extra epoch from replacing it, so the export must read the planted file.
+    last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    (state,) = [v for k, v in last["callbacks"].items() if "ModelCheckpoint" in k]
+    state["best_model_score"] = state["kth_value"] = torch.tensor(-1.0)
+    state["best_k_models"] = {path: torch.tensor(-1.0) for path in state["best_k_models"]}
+    torch.save(last, run / "checkpoints" / "last.ckpt")
+    with pytest.raises(InputError, match="best.ckpt is not a readable torch file") as error:
+        train(data=[toy_data], out=run, preprocess=PREPROCESS, cache_dir=tmp_path / "c", resume=True,
+              **{**TINY, "epochs": 2})
+    assert "weights_only" not in str(error.value)
+    assert not marker.exists()
+    assert load_checkpoint(run / "best.pt").meta["epoch"] == 0  # the first run's export is left as it was
