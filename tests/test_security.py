@@ -88,3 +88,35 @@ def test_a_planted_best_ckpt_is_never_run(toy_data, tmp_path):
     assert "weights_only" not in str(error.value)
     assert not marker.exists()
     assert load_checkpoint(run / "best.pt").meta["epoch"] == 0  # the first run's export is left as it was
+
+
+def test_a_planted_model_or_backbone_is_refused_in_our_words(tmp_path, capsys):
+    from binseg.cli import main
+    from binseg.network.build import create_model
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.network.fcn8s import load_vgg16_backbone
+
+    marker = tmp_path / "ran"
+    evil = plant_pickle(tmp_path / "best.pt", marker)
+    with pytest.raises(InputError, match="model .*best.pt is not a readable binseg checkpoint .*never loads") as error:
+        load_checkpoint(evil)
+    with pytest.raises(InputError, match="pretrained backbone .* is not a readable torch state dict") as backbone:
+        load_vgg16_backbone(create_model("fcn8s", fc_channels=8), evil)
+    assert main(["export", str(evil), "--onnx", str(tmp_path / "m.onnx")]) == 2
+    printed = capsys.readouterr().err
+    for message in (str(error.value), str(backbone.value), printed):
+        # torch's own text advises re-running with weights_only=False, which would run the file
+        assert "weights_only" not in message and "False" not in message and "trust" not in message
+    assert printed.count("\n") == 1 and "Traceback" not in printed
+    assert not marker.exists() and not (tmp_path / "m.onnx").exists()
+
+
+def test_damaged_torch_files_name_the_file_and_the_fix(tmp_path):
+    from binseg.network.checkpoint import load_checkpoint
+
+    good = tmp_path / "good.pt"
+    torch.save({"format": "binseg-checkpoint"}, good)
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[: len(good.read_bytes()) // 2])
+    with pytest.raises(InputError, match=r"cut.pt is not a readable binseg checkpoint \(damaged or not a torch "
+                                         r"file: .*\); pass the best.pt written by `binseg train`"):
+        load_checkpoint(tmp_path / "cut.pt")

@@ -16,6 +16,7 @@ from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.io.atomic import atomic_write_bytes
 from binseg.network.build import MODELS, create_model, resolve_hyper
+from binseg.network.torchfile import load_plain_torch_file
 from binseg.types import CLASS_NAMES
 
 CHECKPOINT_FORMAT = "binseg-checkpoint"
@@ -55,7 +56,7 @@ def save_checkpoint(path: Path, model: nn.Module, *, arch: str, hyper: dict, pre
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def load_checkpoint(path: Path, *, arch: str | None = None, map_location: str = "cpu") -> LoadedModel:
+def load_checkpoint(path: Path, *, arch: str | None = None) -> LoadedModel:
     """Rebuild a model from a binseg checkpoint.
 
     arch : when given, the architecture the caller expects; a checkpoint of another one is refused.
@@ -64,12 +65,8 @@ def load_checkpoint(path: Path, *, arch: str | None = None, map_location: str = 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"model file not found: {path}")
-    try:
-        record = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as error:  # torch raises RuntimeError, UnpicklingError, EOFError... for foreign bytes
-        reason = (str(error).splitlines() or [type(error).__name__])[0][:200]
-        raise InputError(f"model {path} is not a readable binseg checkpoint ({reason}); pass the best.pt "
-                         "written by `binseg train` (not a Lightning .ckpt)") from None
+    record = load_plain_torch_file(path, what="model", kind="binseg checkpoint",
+                                   hint="pass the best.pt written by `binseg train` (not a Lightning .ckpt)")
     if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"model {path} must be a binseg checkpoint (format '{CHECKPOINT_FORMAT}'), got a "
                          "foreign torch file; pass the best.pt written by `binseg train`")

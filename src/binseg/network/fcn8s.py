@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from binseg._checks import InputError
+from binseg.network.torchfile import load_plain_torch_file
 
 #: VGG16 configuration "D": output channels of each 3x3 conv, "M" for a 2x2 max pooling.
 VGG16_LAYERS = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M")
@@ -107,10 +108,8 @@ def load_vgg16_backbone(model: FCN8s, path: Path) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pretrained backbone not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for a foreign or damaged file
-        raise InputError(f"pretrained backbone {path} is not a readable torch state dict ({error})") from None
+    state = load_plain_torch_file(path, what="pretrained backbone", kind="torch state dict",
+                                  hint="pass torchvision's vgg16 ImageNet weights (.pth)")
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if not isinstance(state, dict) or not any(str(k).startswith("features.") for k in state):
