@@ -222,7 +222,7 @@ def test_checkpoint_errors(tmp_path):
     record = torch.load(path, weights_only=True)
     record["arch"], record["hyper"] = "pcnn", TINY["pcnn"]
     torch.save(record, tmp_path / "mislabelled.pt")
-    with pytest.raises(InputError, match="claims arch 'pcnn' but its weights belong to another"):
+    with pytest.raises(InputError, match="claims arch 'pcnn' with hyperparameters .* but its weights belong to another"):
         load_checkpoint(tmp_path / "mislabelled.pt")
     record["arch"] = "segformer"
     torch.save(record, tmp_path / "unknown.pt")
@@ -256,3 +256,94 @@ def test_onnx_export_matches_pytorch(tmp_path):
     (tmp_path / "bad.onnx").write_bytes(b"nope")
     with pytest.raises(InputError, match="not a readable ONNX model"):
         OnnxModel(tmp_path / "bad.onnx")
+
+
+def test_hyperparameter_ranges_and_parameter_bound(monkeypatch):
+    from binseg.network import build
+
+    with pytest.raises(InputError, match=r"hyperparameter levels of arch 'unet' must be in 1\.\.6, got 9"):
+        create_model("unet", levels=9)
+    with pytest.raises(InputError, match=r"hyperparameter base_channels of arch 'unet' must be in 1\.\.256, got -4"):
+        create_model("unet", base_channels=-4)
+    with pytest.raises(InputError, match="levels must be at most 5 with stem_stride 2"):
+        create_model("unet", levels=6, stem_stride=2)
+    with pytest.raises(InputError, match=r"dropout of arch 'fcn8s' must be in 0\.0\.\.0\.99"):
+        create_model("fcn8s", fc_channels=8, dropout=1.0)
+    # One level of 4 channels, by hand: stem 1*4*9 + BN 2*4, block 4*4*9 + BN 2*4, head 4*2 + 2 = 206.
+    shapes = build.state_shapes("unet", base_channels=4, levels=1)
+    assert shapes["stem.0.weight"] == (4, 1, 3, 3) and shapes["head.weight"] == (2, 4, 1, 1)
+    assert sum(p.numel() for p in create_model("unet", base_channels=4, levels=1).parameters()) == 206
+    monkeypatch.setattr(build, "MAX_PARAMETERS", 205)
+    with pytest.raises(InputError, match="would have 206 parameters, more than the 205 binseg builds"):
+        create_model("unet", base_channels=4, levels=1)
+
+
+def test_a_checkpoint_claiming_a_huge_network_is_refused_before_building_it(tmp_path, monkeypatch):
+    from binseg.network import build
+
+    import functools
+
+    devices = []
+    build_unet = build.MODELS["unet"]
+
+    @functools.wraps(build_unet)  # keeps the signature, which lists the hyperparameters
+    def spy(**hyper):  # records where every network is built: only the meta device may see a refused one
+        devices.append(torch.empty(0).device.type)
+        return build_unet(**hyper)
+
+    monkeypatch.setitem(build.MODELS, "unet", spy)
+    small = create_model("unet", base_channels=4, levels=2)
+    path = save_checkpoint(tmp_path / "small.pt", small, arch="unet", hyper=dict(base_channels=4, levels=2),
+                           preprocess=PreprocessConfig(frame_size=64))
+    record = torch.load(path, weights_only=True)
+    devices.clear()
+    for hyper, message in (({"base_channels": 2048}, "base_channels of arch 'unet' must be in 1..256"),
+                           ({"base_channels": 256, "levels": 6}, "would have 2,011,988,738 parameters"),
+                           ({"base_channels": 64, "levels": 2},
+                            r"stem.0.weight has shape \(4, 1, 3, 3\), the hyperparameters give \(64, 1, 3, 3\)")):
+        torch.save({**record, "hyper": hyper}, tmp_path / "claims.pt")
+        with pytest.raises(InputError, match=message):
+            load_checkpoint(tmp_path / "claims.pt")
+    assert set(devices) == {"meta"}
+    assert load_checkpoint(path).hyper["base_channels"] == 4 and devices[-1] == "cpu"
+
+
+def test_damaged_checkpoint_records(tmp_path):
+    model = create_model("unet", **TINY["unet"])
+    path = save_checkpoint(tmp_path / "unet.pt", model, arch="unet", hyper=TINY["unet"],
+                           preprocess=PreprocessConfig(frame_size=64))
+    record = torch.load(path, weights_only=True)
+    for change, message in (({"preprocess": None}, "has no preprocessing record"),
+                            ({"preprocess": {"frame_size": "big"}}, "has a damaged preprocessing record"),
+                            ({"preprocess": {"colour": 1}}, "damaged preprocessing record .*unknown preprocessing"),
+                            ({"hyper": [1, 2]}, "must record its hyperparameters as a dict"),
+                            ({"arch": ["unet"]}, "unknown arch"),
+                            ({"format_version": "1"}, "integer format_version"),
+                            ({"state_dict": {"stem.0.weight": [1.0]}}, "state_dict of tensors"),
+                            ({"class_names": "ab"}, "must name its 2 classes"),
+                            ({"meta": 3}, "meta data as a dict")):
+        changed = dict(record, **change)
+        if change.get("preprocess") is None and "preprocess" in change:
+            del changed["preprocess"]
+        torch.save(changed, tmp_path / "damaged.pt")
+        with pytest.raises(InputError, match=message):
+            load_checkpoint(tmp_path / "damaged.pt")
+
+
+def test_onnx_metadata_must_be_binseg_json(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from binseg.network.export import OnnxModel, export_onnx
+
+    model = create_model("unet", **TINY["unet"])
+    path = save_checkpoint(tmp_path / "m.pt", model, arch="unet", hyper=TINY["unet"],
+                           preprocess=PreprocessConfig(frame_size=64))
+    proto = onnx.load(export_onnx(load_checkpoint(path), tmp_path / "m.onnx"))
+    for value, message in (("{not json", "has binseg metadata that is not JSON"),
+                           ("[1, 2]", "as a JSON object, got list"),
+                           ('{"arch": "unet"}', "carries no binseg preprocessing metadata"),
+                           ('{"preprocess": {"pixel_size": -1}}', "has damaged preprocessing metadata")):
+        proto.metadata_props[0].value = value
+        onnx.save(proto, tmp_path / "edited.onnx")
+        with pytest.raises(InputError, match=message):
+            OnnxModel(tmp_path / "edited.onnx").preprocess

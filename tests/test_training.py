@@ -231,3 +231,17 @@ def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
             assert torch.allclose(trained[name], tensor, atol=1e-6), name
     with pytest.raises(InputError, match="has hyperparameters"):
         train(out=tmp_path / "other", hyper={"base_channels": 8, "levels": 2}, **options)
+
+
+@pytest.mark.parametrize("hyper, message", [("levels=9", "hyperparameter levels of arch 'unet' must be in 1..6, got 9"),
+                                            ("base_channels=-4", "base_channels of arch 'unet' must be in 1..256"),
+                                            ("base_channels=100000", "must be in 1..256")])
+def test_train_refuses_bad_hyperparameters_before_any_work(toy_data, tmp_path, capsys, hyper, message):
+    from binseg.cli import main
+
+    out = tmp_path / "run"
+    code = main(["train", str(toy_data[1]), "--out", str(out), "--hyper", hyper, "--frame-size", "64",
+                 "--cache-dir", str(tmp_path / "cache"), "--no-progress"])
+    error = capsys.readouterr().err
+    assert code == 2 and message in error and error.count("\n") == 1 and "Traceback" not in error
+    assert not (tmp_path / "cache").exists() and not out.exists()

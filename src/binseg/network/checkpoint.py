@@ -15,7 +15,7 @@ from binseg import __version__
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.io.atomic import atomic_write_bytes
-from binseg.network.build import MODELS, create_model, resolve_hyper
+from binseg.network.build import MODELS, create_model, resolve_hyper, state_shapes
 from binseg.network.torchfile import load_plain_torch_file
 from binseg.types import CLASS_NAMES
 
@@ -70,30 +70,72 @@ def load_checkpoint(path: Path, *, arch: str | None = None) -> LoadedModel:
     if not isinstance(record, dict) or record.get("format") != CHECKPOINT_FORMAT:
         raise InputError(f"model {path} must be a binseg checkpoint (format '{CHECKPOINT_FORMAT}'), got a "
                          "foreign torch file; pass the best.pt written by `binseg train`")
-    if record.get("format_version", 0) > CHECKPOINT_VERSION:
-        raise InputError(f"model {path} has checkpoint format version {record['format_version']}, newer than "
+    version = record.get("format_version", 0)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise InputError(f"model {path} must record an integer format_version, got {version!r}; pass the best.pt "
+                         "written by `binseg train`")
+    if version > CHECKPOINT_VERSION:
+        raise InputError(f"model {path} has checkpoint format version {version}, newer than "
                          f"this binseg ({CHECKPOINT_VERSION}); upgrade binseg")
     stored_arch = record.get("arch")
-    if stored_arch not in MODELS:
+    if not isinstance(stored_arch, str) or stored_arch not in MODELS:
         raise InputError(f"model {path} is of unknown arch {stored_arch!r}; this binseg knows: "
                          f"{', '.join(sorted(MODELS))}")
     if arch is not None and arch != stored_arch:
         raise InputError(f"model {path} is a {stored_arch!r} checkpoint, not {arch!r}; pass a {arch} model")
-    model = create_model(stored_arch, **record.get("hyper", {}))
+    hyper, state = record.get("hyper", {}), record.get("state_dict")
+    if not isinstance(hyper, dict) or not all(isinstance(name, str) for name in hyper):
+        raise InputError(f"model {path} must record its hyperparameters as a dict, got {type(hyper).__name__}")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise InputError(f"model {path} must hold a state_dict of tensors; pass the best.pt written by "
+                         "`binseg train`")
     try:
-        model.load_state_dict(record["state_dict"], strict=True)
-    except (KeyError, RuntimeError) as error:
-        raise InputError(f"model {path} claims arch {stored_arch!r} but its weights belong to another "
-                         f"architecture ({str(error).splitlines()[0][:200]})") from None
+        # The file's own shapes must be the shapes its hyperparameters build, checked on torch's meta device
+        # before anything is allocated: a 5 KB file may not claim a network of gigabytes.
+        expected = state_shapes(stored_arch, **hyper)
+    except InputError as error:
+        raise InputError(f"model {path}: {error}") from None
+    found = {name: tuple(tensor.shape) for name, tensor in state.items()}
+    if found != expected:
+        raise InputError(f"model {path} claims arch {stored_arch!r} with hyperparameters {hyper} but its weights "
+                         f"belong to another architecture or size ({_first_difference(found, expected)})")
+    preprocess = _read_preprocess(path, record.get("preprocess"))
+    class_names, meta = record.get("class_names", CLASS_NAMES), record.get("meta", {})
+    if not isinstance(class_names, (list, tuple)) or len(class_names) != 2 or not all(
+            isinstance(name, str) for name in class_names):
+        raise InputError(f"model {path} must name its 2 classes, got {class_names!r:.80}")
+    if not isinstance(meta, dict):
+        raise InputError(f"model {path} must record its meta data as a dict, got {type(meta).__name__}")
+    model = create_model(stored_arch, **hyper)
+    model.load_state_dict(state, strict=True)
     model.eval()
-    return LoadedModel(model=model, arch=stored_arch, hyper=dict(record["hyper"]),
-                       preprocess=PreprocessConfig.from_json(_tuple_roi(record["preprocess"])),
-                       class_names=tuple(record.get("class_names", CLASS_NAMES)), meta=dict(record.get("meta", {})),
-                       path=path)
+    return LoadedModel(model=model, arch=stored_arch, hyper=resolve_hyper(stored_arch, **hyper),
+                       preprocess=preprocess, class_names=tuple(class_names), meta=dict(meta), path=path)
+
+
+def _first_difference(found: dict, expected: dict) -> str:
+    missing, extra = sorted(set(expected) - set(found)), sorted(set(found) - set(expected))
+    if missing:
+        return f"no tensor {missing[0]!r}"
+    if extra:
+        return f"unexpected tensor {extra[0]!r}"
+    name = next(name for name in expected if found[name] != expected[name])
+    return f"{name} has shape {found[name]}, the hyperparameters give {expected[name]}"
+
+
+def _read_preprocess(path: Path, record) -> PreprocessConfig:
+    if not isinstance(record, dict):
+        raise InputError(f"model {path} has no preprocessing record, so its input frames cannot be rebuilt; pass "
+                         "a best.pt written by `binseg train`")
+    try:
+        return PreprocessConfig.from_json(_tuple_roi(record))
+    except (InputError, TypeError, ValueError) as error:
+        raise InputError(f"model {path} has a damaged preprocessing record ({error}); pass a best.pt written "
+                         "by `binseg train`") from None
 
 
 def _tuple_roi(preprocess: dict) -> dict:
     record = dict(preprocess)
-    if record.get("roi") is not None:
+    if isinstance(record.get("roi"), list):
         record["roi"] = tuple(record["roi"])
     return record

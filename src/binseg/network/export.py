@@ -65,16 +65,26 @@ class OnnxModel:
             self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own Fail/InvalidProtobuf types
             raise InputError(f"{path} is not a readable ONNX model ({str(error).splitlines()[0][:200]})") from None
-        record = self.session.get_modelmeta().custom_metadata_map.get("binseg")
-        self.info = json.loads(record) if record else {}
+        self.path = path
+        self.info = _read_metadata(path, self.session.get_modelmeta().custom_metadata_map.get("binseg"))
 
     @property
     def preprocess(self):
+        """The PreprocessConfig the model was trained with (InputError if the metadata holds none)."""
         from binseg.config import PreprocessConfig
 
-        record = dict(self.info["preprocess"])
-        record["roi"] = tuple(record["roi"]) if record.get("roi") is not None else None
-        return PreprocessConfig.from_json(record)
+        record = self.info.get("preprocess")
+        if not isinstance(record, dict):
+            raise InputError(f"ONNX model {self.path} carries no binseg preprocessing metadata; export it with "
+                             "`binseg export`")
+        record = dict(record)
+        if isinstance(record.get("roi"), list):
+            record["roi"] = tuple(record["roi"])
+        try:
+            return PreprocessConfig.from_json(record)
+        except (InputError, TypeError, ValueError) as error:
+            raise InputError(f"ONNX model {self.path} has damaged preprocessing metadata ({error}); export it "
+                             "again with `binseg export`") from None
 
     def predict_logits(self, batch) -> np.ndarray:
         """(B, 1, s, s) or (s, s) float32 -> (B, 2, s, s) or (2, s, s) float32 logits."""
@@ -85,3 +95,18 @@ class OnnxModel:
             raise InputError(f"network input must have shape (B, 1, s, s) or (s, s), got {array.shape}")
         (logits,) = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(array)})
         return logits[0] if single else logits
+
+
+def _read_metadata(path: Path, text: str | None) -> dict:
+    """The "binseg" metadata entry of an exported model as a dict ({} when absent)."""
+    if text is None:
+        return {}
+    try:
+        record = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise InputError(f"ONNX model {path} has binseg metadata that is not JSON ({error.msg} at character "
+                         f"{error.pos}); export it again with `binseg export`") from None
+    if not isinstance(record, dict):
+        raise InputError(f"ONNX model {path} must carry its binseg metadata as a JSON object, got "
+                         f"{type(record).__name__}; export it again with `binseg export`")
+    return record
