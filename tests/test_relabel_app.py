@@ -25,7 +25,10 @@ pytest.importorskip("fastapi")
 pytest.importorskip("httpx")
 from fastapi.testclient import TestClient  # noqa: E402
 
-from binseg.relabel.app import bind_socket, create_app, EditorServer  # noqa: E402
+from binseg.relabel.app import bind_socket, create_app, EditorServer, TOKEN_HEADER  # noqa: E402
+
+#: The port the TestClient's requests name in their Host header (no socket is opened for it).
+PORT = 8765
 
 #: A falsely labelled floor patch and a real 4 mm plate, metres (x_min, x_max, y_min, y_max).
 FALSE_PATCH = (-0.012, -0.004, -0.006, 0.002)
@@ -69,7 +72,15 @@ def dataset(tmp_path):
 
 @pytest.fixture
 def client(dataset):
-    return TestClient(create_app(dataset))
+    app = create_app(dataset, port=PORT)
+    return TestClient(app, base_url=f"http://127.0.0.1:{PORT}", headers={TOKEN_HEADER: app.state.token})
+
+
+def page_token(html: str) -> str:
+    """The token the served page hands to its script."""
+    import re
+
+    return re.search(r'<meta name="binseg-token" content="([^"]+)">', html).group(1)
 
 
 def test_page_and_dataset_summary(client):
@@ -197,7 +208,10 @@ def test_command_serves_on_localhost_and_opens_the_browser(dataset, monkeypatch,
 
     def fake_open(url):
         # The page must already be served when the browser is told to open it; then "press Ctrl+C".
-        with urllib.request.urlopen(url + "api/dataset", timeout=10) as response:
+        with urllib.request.urlopen(url, timeout=10) as response:
+            token = page_token(response.read().decode())
+        request = urllib.request.Request(url + "api/dataset", headers={TOKEN_HEADER: token})
+        with urllib.request.urlopen(request, timeout=10) as response:
             opened.append((url, json.loads(response.read())["num_scans"]))
         os.kill(os.getpid(), signal.SIGINT)
 
@@ -218,3 +232,73 @@ def test_editor_server_listens_only_on_loopback(dataset):
             non_loopback = socket.gethostbyname(socket.gethostname())
             if not non_loopback.startswith("127."):
                 assert probe.connect_ex((non_loopback, port)) != 0
+
+
+def _unchanged(dataset):
+    return (scan_dir(dataset, 0) / "scan.json").read_text(), label_map_path(scan_dir(dataset, 0), "manual").exists()
+
+
+def test_only_the_editor_address_is_served(client, dataset):
+    # DNS rebinding: a page of another site whose name now points at 127.0.0.1 sends its own name as Host.
+    for host in ("evil.example", f"evil.example:{PORT}", "127.0.0.1:9999", "localhost", f"127.0.0.2:{PORT}"):
+        for path in ("/", "/api/dataset", "/static/editor.js"):
+            response = client.get(path, headers={"Host": host})
+            assert response.status_code == 403 and "Host must be 127.0.0.1:8765 or localhost:8765" in response.text
+            assert client.app.state.token not in response.text
+    assert client.get("/api/dataset", headers={"Host": f"localhost:{PORT}"}).status_code == 200
+
+
+def test_every_api_call_needs_the_token_of_this_launch(dataset):
+    app = create_app(dataset, port=PORT)
+    other = create_app(dataset, port=PORT)
+    assert app.state.token != other.state.token and len(app.state.token) >= 32
+    bare = TestClient(app, base_url=f"http://127.0.0.1:{PORT}")
+    page = bare.get("/")
+    assert page.status_code == 200 and page_token(page.text) == app.state.token
+    before = _unchanged(dataset)
+    for headers in ({}, {TOKEN_HEADER: other.state.token}, {TOKEN_HEADER: ""}):
+        for response in (bare.get("/api/dataset", headers=headers), bare.get("/api/scans/000000/depth.png", headers=headers),
+                         bare.post("/api/scans/000000/labels", json={"revision": 0, "operations": []},
+                                   headers=headers)):
+            assert response.status_code == 403 and "must carry this launch's token" in response.json()["detail"]
+    assert _unchanged(dataset) == before
+    assert bare.get("/api/dataset", headers={TOKEN_HEADER: page_token(page.text)}).status_code == 200
+
+
+def test_changes_from_another_origin_are_refused(client, dataset):
+    before = _unchanged(dataset)
+    body = {"revision": 0, "operations": []}
+    for origin in ("http://evil.example", f"http://127.0.0.1:{PORT + 1}", "null"):
+        response = client.post("/api/scans/000000/labels", json=body, headers={"Origin": origin})
+        assert response.status_code == 403 and "must come from the editor's own page" in response.text
+    assert _unchanged(dataset) == before
+    assert client.post("/api/scans/000000/labels", json=body,
+                       headers={"Origin": f"http://localhost:{PORT}"}).status_code == 200
+
+
+def test_request_size_and_work_are_bounded(client, dataset):
+    from binseg.relabel.app import MAX_BODY_BYTES
+    from binseg.relabel.edits import MAX_OPERATIONS
+
+    before = _unchanged(dataset)
+    url = "/api/scans/000000/labels"
+    response = client.post(url, content=b" " * (MAX_BODY_BYTES + 1), headers={"Content-Type": "application/json"})
+    assert response.status_code == 413 and "must be at most 2,097,152 bytes" in response.json()["detail"]
+
+    def chunks():  # no Content-Length: the size would only be known after reading everything
+        yield b'{"revision": 0, "operations": []}'
+
+    response = client.post(url, content=chunks(), headers={"Content-Type": "application/json"})
+    assert response.status_code == 411 and "Content-Length" in response.json()["detail"]
+    rectangle = {"tool": "rectangle", "rows": [0, 1], "cols": [0, 1], "label": 0}
+    response = client.post(url, json={"revision": 0, "operations": [rectangle] * (MAX_OPERATIONS + 1)})
+    assert response.status_code == 413 and "save more often" in response.json()["detail"]
+    assert _unchanged(dataset) == before
+    # The largest brush stroke the page may send is cheap now (distance transform): it saves.
+    rows, cols = decode(client.get("/api/scans/000000").json()).shape
+    points = np.random.default_rng(0).integers(0, (rows, cols), (100_000, 2)).tolist()
+    response = client.post(url, json={"revision": 0, "operations": [
+        {"tool": "brush", "points": points, "radius": 100, "label": WORKPIECE}]})
+    assert response.status_code == 200, response.text
+    saved = decode(response.json())
+    assert ((saved == WORKPIECE) | (saved == 255)).all()

@@ -107,3 +107,54 @@ def test_bad_maps():
         relabel_points(np.zeros(1, np.uint8), np.zeros(1, int), np.zeros((2, 2), np.uint8), np.zeros((1, 2), bool))
     with pytest.raises(InputError, match="point labels shape .2,. does not match .1,."):
         relabel_points(np.zeros(2, np.uint8), np.zeros(1, int), np.zeros((2, 2), np.uint8), np.zeros((2, 2), bool))
+
+
+def test_brush_cells_both_ways_equal_the_disks_by_brute_force():
+    from binseg.relabel.edits import brush_cells
+
+    rng = np.random.default_rng(4)
+    ways = set()
+    for _ in range(150):
+        shape = tuple(int(v) for v in rng.integers(1, 25, 2))
+        radius, count = int(rng.integers(0, 7)), int(rng.integers(1, 40))
+        points = rng.integers(-10, 35, (count, 2))
+        expected = np.zeros(shape, bool)
+        for row, col in points:
+            for r in range(shape[0]):
+                for c in range(shape[1]):
+                    expected[r, c] |= (r - row) ** 2 + (c - col) ** 2 <= radius ** 2
+        d_row, _ = brush_footprint(radius)
+        ways.add(count * len(d_row) <= (shape[0] + 2 * radius) * (shape[1] + 2 * radius))
+        np.testing.assert_array_equal(brush_cells(shape, points, radius), expected)
+    assert ways == {True, False}  # both the stamping and the distance-transform way were checked
+
+
+def test_a_huge_brush_within_the_limits_costs_little_memory():
+    import tracemalloc
+
+    from binseg.relabel.edits import MAX_BRUSH_RADIUS, MAX_STROKE_POINTS
+
+    # The stroke the hardening review sent: 100,000 points of radius 100 asked the old per-point stamping
+    # for 100,000 x 31,417 cells (23 GB); the distance transform needs a few padded maps.
+    points = np.random.default_rng(0).integers(0, (200, 300), (MAX_STROKE_POINTS, 2))
+    tracemalloc.start()
+    out = apply_brush(np.zeros((200, 300), np.uint8), points=points, radius=MAX_BRUSH_RADIUS, label=WORKPIECE)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert out.all() and peak < 50e6
+
+
+def test_edit_logs_over_the_budget_are_refused_before_any_work():
+    from binseg.relabel.edits import MAX_EDIT_WORK, MAX_OPERATIONS, EditTooLarge, edit_work
+
+    rectangle = {"tool": "rectangle", "rows": [0, 1], "cols": [0, 1], "label": 0}
+    with pytest.raises(EditTooLarge, match=f"operations must be at most {MAX_OPERATIONS} in one save, got"):
+        apply_operations(_map(), [rectangle] * (MAX_OPERATIONS + 1))
+    # By hand on a 6 x 8 map: a rectangle costs one map copy (48); a 2-point brush of radius 1 a copy plus
+    # 2 x 5 stamped cells (less than the 8 x 10 padded map).
+    brush = {"tool": "brush", "points": np.array([[1, 1], [2, 2]]), "radius": 1, "label": 1}
+    assert edit_work((6, 8), [rectangle, brush]) == 48 + 48 + 10
+    side = int(np.sqrt(MAX_EDIT_WORK / 1000)) + 1  # a map on which 1,000 rectangles exceed the budget
+    with pytest.raises(EditTooLarge, match=r"must cost at most 50,000,000 cell visits in one save, got"):
+        apply_operations(np.zeros((side, side), np.uint8), [rectangle] * 1000)
+    assert isinstance(EditTooLarge("x"), InputError)

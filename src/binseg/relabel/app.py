@@ -6,6 +6,11 @@ DatasetStore, and nothing else. All work on arrays happens in edits.py and store
     GET  /api/scans/{name}              the scan's label map (base64 uint8, row 0 = lowest y) and metadata
     GET  /api/scans/{name}/depth.png    grey depth picture of the map (row 0 = lowest y)
     POST /api/scans/{name}/labels       {"revision": int, "operations": [...]} -> saved scan (409 if stale)
+
+Only this machine's browser, on the page this launch served, may use it: every request must name the server
+by 127.0.0.1:PORT or localhost:PORT in Host (a site that rebinds its own name to 127.0.0.1 sends its name);
+POSTs from a page must come from that origin; every /api call must carry the launch's random token, which
+only the served page holds; a body is at most MAX_BODY_BYTES and an edit log at most edits.MAX_EDIT_WORK.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import base64
 import errno
 import logging
+import secrets
 import socket
 import threading
 import webbrowser
@@ -25,6 +31,11 @@ logger = logging.getLogger(__name__)
 HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 STATIC = Path(__file__).with_name("static")
+#: The header that carries the per-launch token, and where index.html receives it.
+TOKEN_HEADER = "X-Binseg-Token"
+TOKEN_PLACEHOLDER = "__BINSEG_TOKEN__"
+#: Largest request body: an edit log of some 150,000 brush points.
+MAX_BODY_BYTES = 2 * 1024 * 1024
 
 
 def _view_json(view, store) -> dict:
@@ -42,19 +53,60 @@ def _view_json(view, store) -> dict:
             "labels": base64.b64encode(np.ascontiguousarray(view.cells, dtype=np.uint8).tobytes()).decode()}
 
 
-def create_app(dataset: Path):
-    """The FastAPI application serving one dataset folder (raises InputError if it is not a dataset)."""
-    from fastapi import Body, FastAPI, HTTPException
-    from fastapi.responses import FileResponse, Response
+def _refusal(headers, *, method: str, path: str, port: int, token: str) -> tuple[int, str] | None:
+    """(status, reason) when a request must be refused before any route runs, else None."""
+    hosts = {f"{HOST}:{port}", f"localhost:{port}"}
+    host = headers.get("host", "")
+    if host not in hosts:
+        return 403, (f"Host must be {HOST}:{port} or localhost:{port}, got {host[:80]!r}; open the address the "
+                     "label editor printed")
+    origin = headers.get("origin")
+    if method not in ("GET", "HEAD") and origin is not None and origin not in {f"http://{h}" for h in hosts}:
+        return 403, f"requests that change labels must come from the editor's own page, got origin {origin[:80]!r}"
+    if path.startswith("/api/") and not secrets.compare_digest(headers.get(TOKEN_HEADER.lower(), "").encode(),
+                                                               token.encode()):
+        return 403, (f"the {TOKEN_HEADER} header must carry this launch's token; reload the page at the address "
+                     "the label editor printed")
+    if method not in ("GET", "HEAD"):
+        length = headers.get("content-length")
+        if length is None or not length.isdigit():
+            return 411, "a request body must have a Content-Length"
+        if int(length) > MAX_BODY_BYTES:
+            return 413, (f"a request body must be at most {MAX_BODY_BYTES:,} bytes, got {int(length):,}; save "
+                         "more often")
+    return None
+
+
+def create_app(dataset: Path, *, port: int = 0, token: str | None = None):
+    """The FastAPI application serving one dataset folder (raises InputError if it is not a dataset).
+
+    port : the port it is served on, the only one accepted in the Host header.
+    token : the secret every /api request must carry in TOKEN_HEADER (default: a new random one, in
+        app.state.token); the served index.html holds it.
+    """
+    from fastapi import Body, FastAPI, HTTPException, Request
+    from fastapi.responses import HTMLResponse, JSONResponse, Response
     from fastapi.staticfiles import StaticFiles
 
     from binseg.pictures import encode_png, gray_depth
+    from binseg.relabel.edits import EditTooLarge
     from binseg.relabel.store import DatasetStore, ScanNotFound, StaleRevision
 
     store = DatasetStore(dataset)
+    token = token or secrets.token_urlsafe(32)
     app = FastAPI(title="binseg label editor", docs_url=None, redoc_url=None, openapi_url=None)
-    app.state.store = store
+    app.state.store, app.state.token, app.state.port = store, token, port
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    page = (STATIC / "index.html").read_text().replace(TOKEN_PLACEHOLDER, token)
+
+    @app.middleware("http")
+    async def guard(request: Request, call_next):
+        refusal = _refusal(request.headers, method=request.method, path=request.url.path, port=app.state.port,
+                           token=token)
+        if refusal is not None:
+            logger.warning("refused %s %s: %s", request.method, request.url.path, refusal[1])
+            return JSONResponse({"detail": refusal[1]}, status_code=refusal[0])
+        return await call_next(request)
 
     def view_or_error(name: str):
         try:
@@ -66,7 +118,7 @@ def create_app(dataset: Path):
 
     @app.get("/")
     def index():
-        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
 
     @app.get("/api/dataset")
     def dataset_summary():
@@ -93,6 +145,8 @@ def create_app(dataset: Path):
             raise HTTPException(status_code=404, detail=str(error))
         except StaleRevision as error:
             raise HTTPException(status_code=409, detail=str(error))
+        except EditTooLarge as error:
+            raise HTTPException(status_code=413, detail=str(error))
         except InputError as error:
             raise HTTPException(status_code=422, detail=str(error))
         logger.info("saved scan %s (revision %d)", name, view.revision)
@@ -125,9 +179,13 @@ class EditorServer:
     def __init__(self, dataset: Path, *, port: int = DEFAULT_PORT):
         import uvicorn
 
-        self.app = create_app(dataset)
         self.socket = bind_socket(port)
         self.port = self.socket.getsockname()[1]
+        try:
+            self.app = create_app(dataset, port=self.port)
+        except BaseException:
+            self.socket.close()
+            raise
         self.url = f"http://{HOST}:{self.port}/"
         config = uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off")
         self.server = uvicorn.Server(config)

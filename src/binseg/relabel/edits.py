@@ -16,6 +16,14 @@ TOOLS = ("rectangle", "brush")
 #: Largest brush radius, cells; and most points in one brush stroke (a guard against a runaway page).
 MAX_BRUSH_RADIUS = 100
 MAX_STROKE_POINTS = 100_000
+#: Most operations in one saved edit log, and most cell visits replaying it may cost (edit_work): a few
+#: seconds of work at most, so one request can neither exhaust memory nor hold the store's lock for long.
+MAX_OPERATIONS = 2_000
+MAX_EDIT_WORK = 50_000_000
+
+
+class EditTooLarge(InputError):
+    """An edit log over MAX_OPERATIONS or MAX_EDIT_WORK (the server answers 413)."""
 
 
 def _check_map(cells: np.ndarray) -> np.ndarray:
@@ -68,22 +76,66 @@ def apply_brush(cells: np.ndarray, *, points: np.ndarray, radius: int, label: in
     [[0, 1, 0, 0], [1, 1, 1, 0], [0, 1, 0, 0]]
     """
     cells, label = _check_map(cells), _check_label(label)
+    points, radius = _check_stroke(points, radius)
+    out = cells.copy()
+    out[brush_cells(cells.shape, points, radius) & (out != IGNORE)] = label
+    return out
+
+
+def _check_stroke(points, radius) -> tuple[np.ndarray, int]:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 2 or not 1 <= len(points) <= MAX_STROKE_POINTS:
         raise InputError(f"brush points must be a list of 1..{MAX_STROKE_POINTS} [row, col] pairs, "
                          f"got shape {points.shape}")
-    if isinstance(radius, bool) or int(radius) != radius or not 0 <= radius <= MAX_BRUSH_RADIUS:
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer, float)) or int(radius) != radius or not (
+            0 <= radius <= MAX_BRUSH_RADIUS):
         raise InputError(f"brush radius must be an integer number of cells in 0..{MAX_BRUSH_RADIUS}, got {radius!r}")
-    d_row, d_col = brush_footprint(int(radius))
-    row = (points[:, :1].astype(np.int64) + d_row).ravel()
-    col = (points[:, 1:].astype(np.int64) + d_col).ravel()
-    rows, cols = cells.shape
-    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-    out = cells.copy()
-    row, col = row[inside], col[inside]
-    paint = out[row, col] != IGNORE
-    out[row[paint], col[paint]] = label
-    return out
+    return points.astype(np.int64), int(radius)
+
+
+def brush_cells(shape: tuple[int, int], points: np.ndarray, radius: int) -> np.ndarray:
+    """(rows, cols) bool: the cells within radius of any stroke point (d_row^2 + d_col^2 <= radius^2).
+
+    Two exact ways, whichever visits fewer cells: stamping the disk at each point (points x disk cells), or
+    the Euclidean distance transform of the map padded by the radius (a pass over the padded map, whatever
+    the number of points).
+
+    >>> brush_cells((2, 3), np.array([[0, 0]]), 1).astype(int).tolist()
+    [[1, 1, 0], [1, 0, 0]]
+    """
+    rows, cols = shape
+    d_row, d_col = brush_footprint(radius)
+    if len(points) * len(d_row) <= (rows + 2 * radius) * (cols + 2 * radius):
+        row, col = (points[:, :1] + d_row).ravel(), (points[:, 1:] + d_col).ravel()
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        covered = np.zeros(shape, dtype=bool)
+        covered[row[inside], col[inside]] = True
+        return covered
+    from scipy.ndimage import distance_transform_edt
+
+    # Points farther than the radius off the map cannot reach it; the rest are seeds on the padded map.
+    padded = (points >= -radius).all(axis=1) & (points[:, 0] < rows + radius) & (points[:, 1] < cols + radius)
+    is_far = np.ones((rows + 2 * radius, cols + 2 * radius), dtype=bool)
+    is_far[points[padded, 0] + radius, points[padded, 1] + radius] = False
+    if is_far.all():
+        return np.zeros(shape, dtype=bool)
+    distance = distance_transform_edt(is_far)[radius:radius + rows, radius:radius + cols]
+    # Squared distances are integers; +0.5 absorbs the sqrt's rounding.
+    return distance ** 2 <= radius ** 2 + 0.5
+
+
+def edit_work(shape: tuple[int, int], operations: list) -> int:
+    """Cells visited replaying a validated edit log on a map of this shape: per operation a copy of the map,
+    plus the rectangle's area or the cheaper of the brush's two ways (see brush_cells). Footprints cost as much."""
+    rows, cols = shape
+    work = 0
+    for operation in operations:
+        work += rows * cols
+        if operation["tool"] == "brush":
+            radius = int(operation["radius"])
+            work += min(len(operation["points"]) * len(brush_footprint(radius)[0]),
+                        (rows + 2 * radius) * (cols + 2 * radius))
+    return work
 
 
 def _integer_pair(value, what: str) -> tuple[int, int]:
@@ -99,32 +151,53 @@ def apply_operations(cells: np.ndarray, operations: list) -> np.ndarray:
     operations : list of dicts, each
         {"tool": "rectangle", "rows": [r0, r1], "cols": [c0, c1], "label": 0 | 1} or
         {"tool": "brush", "points": [[r, c], ...], "radius": r, "label": 0 | 1}.
+    Raises EditTooLarge (an InputError) before any work when the log is over MAX_OPERATIONS or MAX_EDIT_WORK.
 
     >>> apply_operations(np.ones((2, 2), np.uint8), [{"tool": "rectangle", "rows": [0, 0], "cols": [0, 1],
     ...                                                "label": 0}]).tolist()
     [[0, 0], [1, 1]]
     """
     out = _check_map(cells).copy()
+    for edit in _parse_operations(out.shape, operations):
+        if edit["tool"] == "rectangle":
+            out = apply_rectangle(out, rows=edit["rows"], cols=edit["cols"], label=edit["label"])
+        else:
+            out = apply_brush(out, points=edit["points"], radius=edit["radius"], label=edit["label"])
+    return out
+
+
+def _parse_operations(shape: tuple[int, int], operations) -> list[dict]:
+    """The edit log validated (points as (K, 2) int64 arrays), within MAX_OPERATIONS and MAX_EDIT_WORK."""
     if not isinstance(operations, list):
         raise InputError(f"operations must be a list, got {type(operations).__name__}")
+    if len(operations) > MAX_OPERATIONS:
+        raise EditTooLarge(f"operations must be at most {MAX_OPERATIONS} in one save, got {len(operations)}; "
+                           "save more often")
+    edits = []
     for index, operation in enumerate(operations):
         if not isinstance(operation, dict) or operation.get("tool") not in TOOLS:
             tool = operation.get("tool") if isinstance(operation, dict) else operation
             raise InputError(f"operation {index} must have a tool from {', '.join(TOOLS)}, got {tool!r}")
         try:
+            label = _check_label(operation.get("label"))
             if operation["tool"] == "rectangle":
-                out = apply_rectangle(out, rows=_integer_pair(operation.get("rows"), "rectangle rows"),
-                                      cols=_integer_pair(operation.get("cols"), "rectangle cols"),
-                                      label=operation.get("label"))
+                edits.append({"tool": "rectangle", "label": label,
+                              "rows": _integer_pair(operation.get("rows"), "rectangle rows"),
+                              "cols": _integer_pair(operation.get("cols"), "rectangle cols")})
             else:
                 points = operation.get("points")
                 if not isinstance(points, list) or not all(isinstance(p, list) for p in points):
                     raise InputError(f"brush points must be a list of [row, col] pairs, got {points!r:.60}")
                 pairs = np.array([_integer_pair(p, "a brush point") for p in points], dtype=np.int64).reshape(-1, 2)
-                out = apply_brush(out, points=pairs, radius=operation.get("radius"), label=operation.get("label"))
+                pairs, radius = _check_stroke(pairs, operation.get("radius"))
+                edits.append({"tool": "brush", "label": label, "points": pairs, "radius": radius})
         except InputError as error:
             raise InputError(f"operation {index}: {error}") from None
-    return out
+    work = edit_work(shape, edits)
+    if work > MAX_EDIT_WORK:
+        raise EditTooLarge(f"the edit log must cost at most {MAX_EDIT_WORK:,} cell visits in one save, got "
+                           f"{work:,} ({len(edits)} operations on a {shape[0]}x{shape[1]} map); save more often")
+    return edits
 
 
 def operation_footprint(shape: tuple[int, int], operations: list) -> np.ndarray:
@@ -133,14 +206,13 @@ def operation_footprint(shape: tuple[int, int], operations: list) -> np.ndarray:
     >>> operation_footprint((2, 3), [{"tool": "rectangle", "rows": [0, 0], "cols": [1, 5], "label": 0}]).tolist()
     [[False, True, True], [False, False, False]]
     """
-    # Painting a background map with workpiece, one operation at a time, marks what each one covers
-    # (this also validates the log exactly as apply_operations does).
     covered = np.zeros(shape, dtype=bool)
-    blank = np.zeros(shape, dtype=np.uint8)
-    for index, operation in enumerate(operations):
-        painted = apply_operations(blank, [{**operation, "label": WORKPIECE}] if isinstance(operation, dict)
-                                   else [operation])
-        covered |= painted == WORKPIECE
+    for edit in _parse_operations(shape, operations):  # validates the log exactly as apply_operations does
+        if edit["tool"] == "rectangle":
+            (row0, row1), (col0, col1) = sorted(edit["rows"]), sorted(edit["cols"])
+            covered[max(row0, 0):max(row1 + 1, 0), max(col0, 0):max(col1 + 1, 0)] = True
+        else:
+            covered |= brush_cells(shape, edit["points"], edit["radius"])
     return covered
 
 

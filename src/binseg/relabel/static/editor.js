@@ -79,17 +79,23 @@ function fitZoom() {
 }
 
 // --- loading and saving ------------------------------------------------------------------------------
+// The server refuses any /api call without the token it wrote into this page (see app.py).
+const TOKEN = document.querySelector('meta[name="binseg-token"]').content;
+async function send(url, options = {}) {
+  const response = await fetch(url, { ...options, headers: { ...(options.headers || {}), "X-Binseg-Token": TOKEN } });
+  if (!response.ok) {
+    const body = await response.json().catch(() => ({}));
+    throw new Error(body.detail || `${response.status} ${response.statusText}`);
+  }
+  return response;
+}
 async function request(url, options) {
-  const response = await fetch(url, options);
-  const body = await response.json().catch(() => ({}));
-  if (!response.ok) throw new Error(body.detail || `${response.status} ${response.statusText}`);
-  return body;
+  return (await send(url, options)).json();
 }
 function decodeLabels(text) { return Uint8Array.from(atob(text), (ch) => ch.charCodeAt(0)); }
 async function loadDepth(name) {
-  const image = new Image();
-  image.src = `/api/scans/${name}/depth.png?t=${Date.now()}`;
-  await image.decode();
+  const image = await createImageBitmap(await (await send(`/api/scans/${name}/depth.png`)).blob(),
+    { colorSpaceConversion: "none", premultiplyAlpha: "none" });
   const scratch = document.createElement("canvas");
   scratch.width = image.width; scratch.height = image.height;
   const ctx = scratch.getContext("2d");
