@@ -245,3 +245,26 @@ def test_train_refuses_bad_hyperparameters_before_any_work(toy_data, tmp_path, c
     error = capsys.readouterr().err
     assert code == 2 and message in error and error.count("\n") == 1 and "Traceback" not in error
     assert not (tmp_path / "cache").exists() and not out.exists()
+
+
+def test_training_into_a_used_folder_is_refused_without_resume(toy_data, tmp_path, capsys):
+    from binseg.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", str(toy_data[1]), "--out", str(out), "--frame-size", "64", "--pixel-size-rule", "fixed",
+            "--base-channels", "4", "--hyper", "levels=2", "--epochs", "1", "--batch-size", "3",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    first = (out / "best.pt").read_bytes()
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert f"--out {out} already holds files" in error and "pass --resume" in error and "a new --out" in error
+    assert error.count("\n") == 1 and (out / "best.pt").read_bytes() == first
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["best.ckpt", "last.ckpt"]
+    (out / "checkpoints" / "last.ckpt").unlink()
+    assert main(argv + ["--resume"]) == 2
+    assert "--resume needs" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(argv[:2] + ["--out", str(tmp_path / "file")] + argv[4:]) == 2
+    assert "must be a folder, got a file" in capsys.readouterr().err

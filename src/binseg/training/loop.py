@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.utilities import rank_zero_only
 
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
@@ -86,6 +87,9 @@ def make_train_config(**options) -> TrainConfig:
         from binseg._checks import check_frame_size
 
         check_frame_size(config.crop_size)
+    from binseg.network.build import state_shapes
+
+    state_shapes(config.arch, **config.hyper)  # unknown, out-of-range or too large hyperparameters, before any work
     if config.pretrained_backbone is not None and config.arch != "fcn8s":
         raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
     return config
@@ -116,6 +120,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     sources = frames.list_scan_sources([Path(d) for d in data])
     train_sources, val_sources = frames.split_sources(sources, val_fraction=config.val_fraction, seed=config.seed,
                                                       split_file=config.split_file)
+    if rank_zero_only.rank == 0:  # the other ranks start when rank 0 may already be writing into out
+        _check_run_folder(out, resume=config.resume)
     if config.context:
         train_sources = frames.vary_context(train_sources, seed=config.seed)
     train_paths = frames.prepare_frames(train_sources, preprocess, config.cache_dir, progress=config.progress,
@@ -215,6 +221,20 @@ def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, 
     meta = {**meta, "epoch": record.get("epoch"), "global_step": record.get("global_step"),
             "best_val_loss": None if score is None else float(score)}
     return save_checkpoint(target, model, arch=arch, hyper=hyper, preprocess=preprocess, meta=meta)
+
+
+def _check_run_folder(out: Path, *, resume: bool) -> None:
+    """A new run needs an empty or new folder: Lightning would write best-v1.ckpt beside an old best.ckpt, and
+    best.pt, curves and logs of two runs would mix. A resumed run needs the folder's last.ckpt."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} must be a folder, got a file; pass a new --out folder")
+    used = out.is_dir() and any(out.iterdir())
+    if used and not resume:
+        raise InputError(f"--out {out} already holds files (an earlier run?); pass --resume to continue that run "
+                         "from its checkpoints/last.ckpt, or a new --out folder")
+    if used and resume and not (out / "checkpoints" / "last.ckpt").is_file():
+        raise InputError(f"--resume needs {out / 'checkpoints' / 'last.ckpt'}, which does not exist; pass the "
+                         "--out folder of the run to continue, or drop --resume and pass a new --out folder")
 
 
 def _read_lightning_checkpoint(ckpt: Path) -> dict:
