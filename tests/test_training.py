@@ -268,3 +268,33 @@ def test_training_into_a_used_folder_is_refused_without_resume(toy_data, tmp_pat
     (tmp_path / "file").write_text("x")
     assert main(argv[:2] + ["--out", str(tmp_path / "file")] + argv[4:]) == 2
     assert "must be a folder, got a file" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_two_process_cpu_ddp_exports_once_and_every_rank_exits_0(toy_data, tmp_path):
+    # A user's multi-GPU or multi-node run behaves like this: Lightning re-launches the command once per
+    # extra rank (here 1), each trains on its shard, and only rank 0 may export and print.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import binseg
+    from binseg.network.checkpoint import load_checkpoint
+
+    source = str(Path(binseg.__file__).parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [source, os.environ.get("PYTHONPATH")])),
+           "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "binseg.cli", "train", str(toy_data[1]), "--out", str(out), "--frame-size", "64",
+         "--pixel-size-rule", "fixed", "--base-channels", "4", "--hyper", "levels=2", "--epochs", "1",
+         "--batch-size", "3", "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--accelerator", "cpu",
+         "--devices", "2", "--strategy", "ddp", "--num-threads", "1"],
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Starting with 2 processes" in result.stderr  # Lightning's word that both ranks joined
+    assert "binseg train: error" not in result.stderr and "Traceback" not in result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("best unet checkpoint") and str(out / "best.pt") in lines[0]
+    assert load_checkpoint(out / "best.pt").meta["epoch"] == 0 and (out / "train.json").is_file()

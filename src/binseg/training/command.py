@@ -48,6 +48,8 @@ def _run_train(args) -> int:
     # Training's own default frame is small (CPU real-time); the paper's 800 is one flag away.
     preprocess = preprocess_config_from_args(args, base=REALTIME_PREPROCESS)
     best = train(data=args.data, out=args.out, preprocess=preprocess, **options)
+    if best is None:  # a DDP rank other than 0: rank 0 reports
+        return 0
     from binseg.network.checkpoint import load_checkpoint
 
     loaded = load_checkpoint(best)

@@ -95,8 +95,10 @@ def make_train_config(**options) -> TrainConfig:
     return config
 
 
-def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(), **options) -> Path:
-    """Train a network on one or more labelled datasets and return the path of the best checkpoint.
+def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(),
+          **options) -> Path | None:
+    """Train a network on one or more labelled datasets and return the path of the best checkpoint (None on
+    the ranks other than 0 of a distributed run, which return once rank 0 has written it).
 
     data : dataset folders (binseg layout or a PhoXi example folder), mixed into one training set.
     out : run folder: best.pt, last.pt (self-describing, see binseg.network.checkpoint), checkpoints/
@@ -179,8 +181,22 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
             raise
         raise InputError(f"training ran out of memory on {preprocess.frame_size}-pixel frames with batch size "
                          f"{config.batch_size}; lower --batch-size, --crop-size or --frame-size") from None
+    # Rank 0 alone exports and reports; the other ranks wait at a barrier until its files are written, so
+    # every process of a DDP job ends after the run is complete (and none reads a best.pt not there yet).
     if not trainer.is_global_zero:
-        return out / "best.pt"
+        trainer.strategy.barrier("binseg-export")
+        return None
+    try:
+        return _export_run(trainer, saver, out, module, config, hyper, preprocess, train_sources, val_sources,
+                           started)
+    finally:
+        trainer.strategy.barrier("binseg-export")
+
+
+def _export_run(trainer, saver, out: Path, module, config: TrainConfig, hyper: dict, preprocess: PreprocessConfig,
+                train_sources, val_sources, started: float) -> Path:
+    """best.pt, last.pt and train.json from the checkpoints this run's ModelCheckpoint wrote."""
+    from binseg.training import dataset as frames
 
     meta = {"training": {"train": frames.summarize_sources(train_sources),
                          "val": frames.summarize_sources(val_sources),
@@ -190,7 +206,6 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     if not saver.best_model_path:
         raise InputError(f"training stopped before its first epoch ended, so there is no model to write; raise "
                          f"--max-minutes (got {config.max_minutes})")
-    # The files this run's ModelCheckpoint wrote (Lightning names a new one best-v1.ckpt if best.ckpt exists).
     best = _export_lightning_checkpoint(Path(saver.best_model_path), out / "best.pt", module, hyper, preprocess,
                                         meta)
     _export_lightning_checkpoint(Path(saver.last_model_path), out / "last.pt", module, hyper, preprocess, meta)
