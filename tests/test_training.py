@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -298,3 +300,28 @@ def test_two_process_cpu_ddp_exports_once_and_every_rank_exits_0(toy_data, tmp_p
     lines = result.stdout.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("best unet checkpoint") and str(out / "best.pt") in lines[0]
     assert load_checkpoint(out / "best.pt").meta["epoch"] == 0 and (out / "train.json").is_file()
+
+
+def test_each_training_option_is_declared_once_and_reaches_train_config():
+    import argparse
+    from dataclasses import fields
+
+    from binseg.cli import build_parser
+    from binseg.training.options import TrainConfig, make_train_config, train_options_from_args
+
+    parser = build_parser()
+    (subparsers,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    train_parser = subparsers.choices["train"]
+    dests = {action.dest for action in train_parser._actions}
+    assert {f.name for f in fields(TrainConfig)} <= dests  # one flag per field, derived from the dataclass
+    base = ["train", "data", "--out", "run"]
+    assert train_options_from_args(parser.parse_args(base)) == {}  # defaults stay in TrainConfig
+    args = parser.parse_args(base + ["--no-augment", "--lr", "0.5", "--devices", "2", "--hyper", "levels=2",
+                                     "--hyper", "separable=true", "--resume", "--cache-dir", "c", "--arch", "pcnn"])
+    assert train_options_from_args(args) == {"augment": False, "learning_rate": 0.5, "devices": 2, "resume": True,
+                                             "hyper": {"levels": 2, "separable": True}, "cache_dir": Path("c"),
+                                             "arch": "pcnn"}
+    config = make_train_config(**{**train_options_from_args(args), "arch": "unet"})
+    assert config.augment is False and config.context is True and config.epochs == 350
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + ["--loss", "dice"])

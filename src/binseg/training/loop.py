@@ -8,7 +8,6 @@ import io
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import lightning as L
@@ -16,83 +15,9 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
+from binseg.training.options import TrainConfig, make_train_config
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every training option and its default (paper: Adam, learning rate 1e-5, batch 12, 350 epochs).
-
-    arch, hyper : the network (binseg.network.build); hyper defaults are the builder's.
-    crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
-    augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
-    gain, tilt : height augmentation (see training.dataset.Augmentation).
-    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
-    max_minutes : stop after this wall time (the best checkpoint so far is kept).
-    init_from : a binseg checkpoint whose weights start the run (fine-tuning, e.g. the shipped model on a
-        cell's own auto-labelled scans); its arch and hyperparameters must match.
-    cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
-    resume : continue from <out>/checkpoints/last.ckpt when it exists.
-    accelerator, devices, num_nodes, strategy : Lightning Trainer device flags.
-    """
-
-    arch: str = "unet"
-    hyper: dict = field(default_factory=dict)
-    epochs: int = 350
-    batch_size: int = 12
-    learning_rate: float = 1e-5
-    loss: str = "class_mean"
-    val_fraction: float = 0.1
-    split_file: Path | None = None
-    seed: int = 0
-    crop_size: int | None = None
-    augment: bool = True
-    scale: float = 0.1
-    noise_std: float = 0.02
-    dropout: float = 0.02
-    gain: float = 0.5
-    tilt: float = 0.3
-    context: bool = True
-    patch_pixels: int = 1024
-    max_minutes: float | None = None
-    cache_dir: Path | None = None
-    resume: bool = False
-    pretrained_backbone: Path | None = None
-    init_from: Path | None = None
-    accelerator: str = "auto"
-    devices: str | int = "auto"
-    num_nodes: int = 1
-    strategy: str = "auto"
-    num_workers: int = 0
-    num_threads: int | None = None
-    progress: bool = True
-
-    def to_json(self) -> dict:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
-
-
-def make_train_config(**options) -> TrainConfig:
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise InputError(f"unknown training option {unknown[0]!r}; choose from: {', '.join(sorted(known))}")
-    config = TrainConfig(**options)
-    for name in ("epochs", "batch_size"):
-        if getattr(config, name) < 1:
-            raise InputError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(config, name)}")
-    if not config.learning_rate > 0:
-        raise InputError(f"learning rate must be positive, got {config.learning_rate}")
-    if config.crop_size is not None:
-        from binseg._checks import check_frame_size
-
-        check_frame_size(config.crop_size)
-    from binseg.network.build import state_shapes
-
-    state_shapes(config.arch, **config.hyper)  # unknown, out-of-range or too large hyperparameters, before any work
-    if config.pretrained_backbone is not None and config.arch != "fcn8s":
-        raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
-    return config
 
 
 def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(),
@@ -104,7 +29,7 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     out : run folder: best.pt, last.pt (self-describing, see binseg.network.checkpoint), checkpoints/
         (Lightning .ckpt, for --resume), logs/ (CSV, TensorBoard when installed), curves.png, train.json.
     preprocess : the core preprocessing; stored in the checkpoint so inference sees the same frames.
-    options : TrainConfig fields.
+    options : TrainConfig fields (binseg.training.options).
     """
     config = make_train_config(**options)
     if config.crop_size is not None and config.crop_size > preprocess.frame_size:

@@ -1,0 +1,164 @@
+"""Every training option, declared once: TrainConfig's fields carry their default (the dataclass) and their
+command-line flag (field metadata), from which `binseg train`'s parser and the options it passes to train()
+are derived. Imports neither torch nor Lightning, so building the CLI stays cheap."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+
+from binseg._checks import InputError
+
+#: The parser's argument groups, in the order `binseg train --help` lists them.
+GROUPS = {"model": "model", "optimisation": "optimisation (defaults: the paper's)", "data": "data", "run": "run"}
+
+
+def _hyper_value(text: str):
+    """'base_channels=16' -> ('base_channels', 16): values parsed as JSON (numbers, true/false), else text."""
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--hyper must be NAME=VALUE, got {text!r}")
+    name, value = text.split("=", 1)
+    try:
+        return name.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return name.strip(), value
+
+
+def _devices(text: str):
+    return int(text) if text.isdigit() else text
+
+
+def _option(default, group: str, help: str | None = None, *, flags: tuple[str, ...] = (), negate: bool = False,
+            show_default: bool = False, default_factory=None, **argparse_options):
+    """A TrainConfig field and its flag. flags : names (default --field-name). negate : a bool that is on
+    by default and turned off by --no-NAME. show_default : append "(default X)" to the help. Other keywords
+    go to argparse's add_argument (type, choices, metavar, action)."""
+    cli = {"group": group, "help": help, "flags": flags, "negate": negate, "show_default": show_default,
+           "argparse": argparse_options}
+    if default_factory is not None:
+        return field(default_factory=default_factory, metadata={"cli": cli})
+    return field(default=default, metadata={"cli": cli})
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training option and its default (paper: Adam, learning rate 1e-5, batch 12, 350 epochs).
+
+    arch, hyper : the network (binseg.network.build); hyper defaults are the builder's.
+    crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
+    augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
+    gain, tilt : height augmentation (see training.dataset.Augmentation).
+    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
+    max_minutes : stop after this wall time (the best checkpoint so far is kept).
+    init_from : a binseg checkpoint whose weights start the run (fine-tuning, e.g. the shipped model on a
+        cell's own auto-labelled scans); its arch and hyperparameters must match.
+    cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
+    resume : continue from <out>/checkpoints/last.ckpt when it exists.
+    accelerator, devices, num_nodes, strategy : Lightning Trainer device flags.
+    """
+
+    arch: str = _option("unet", "model", "network", show_default=True, choices=("unet", "fcn8s", "pcnn"))
+    hyper: dict = _option(None, "model", "network hyperparameter, repeatable (e.g. base_channels=16)",
+                          default_factory=dict, type=_hyper_value, action="append", metavar="NAME=VALUE")
+    epochs: int = _option(350, "optimisation", "maximum epochs", show_default=True, type=int)
+    batch_size: int = _option(12, "optimisation", "frames per batch", show_default=True, type=int)
+    learning_rate: float = _option(1e-5, "optimisation", "Adam step size", show_default=True,
+                                   flags=("--learning-rate", "--lr"), type=float)
+    loss: str = _option("class_mean", "optimisation", "cross-entropy averaged per class then over classes "
+                        "(default, paper) or per pixel", choices=("class_mean", "pixel"))
+    val_fraction: float = _option(0.1, "data", "seeded random validation share", show_default=True, type=float)
+    split_file: Path | None = _option(None, "data", "text file of validation scans, one DATASET/SCAN or SCAN per "
+                                      "line", type=Path)
+    seed: int = _option(0, "optimisation", type=int)
+    crop_size: int | None = _option(None, "data", "train on random crops of this side (multiple of 32)", type=int)
+    augment: bool = _option(True, "data", "no rotation, scaling, flips, noise or dropout", negate=True)
+    scale: float = _option(0.1, "data", "largest relative scaling", show_default=True, type=float)
+    noise_std: float = _option(0.02, "data", "largest depth noise, standardized units", type=float)
+    dropout: float = _option(0.02, "data", "largest fraction of pixels replaced as holes", type=float)
+    gain: float = _option(0.5, "data", "heights scaled by up to 1 +- gain (log-uniform)", show_default=True,
+                          type=float)
+    tilt: float = _option(0.3, "data", "largest plane added to the heights, standardized units centre to edge",
+                          show_default=True, type=float)
+    context: bool = _option(True, "data", "train on each scan's roi only (default: a quarter +15 cm of floor, a "
+                            "quarter the whole view)", negate=True)
+    patch_pixels: int = _option(1024, "data", "pcnn: patches drawn per batch", show_default=True, type=int)
+    max_minutes: float | None = _option(None, "optimisation", "stop after this wall time", type=float)
+    cache_dir: Path | None = _option(None, "data", "frame cache (default ~/.cache/binseg/frames)", type=Path)
+    resume: bool = _option(False, "run", "continue from OUT/checkpoints/last.ckpt", action="store_true")
+    pretrained_backbone: Path | None = _option(None, "model", "fcn8s: torchvision vgg16 ImageNet weights (.pth) to "
+                                               "start from; never downloaded", type=Path, metavar="FILE")
+    init_from: Path | None = _option(None, "model", "start from this binseg checkpoint's weights (fine-tune, e.g. "
+                                     "the shipped model on your cell's scans); same arch and hyperparameters",
+                                     type=Path, metavar="MODEL.pt")
+    accelerator: str = _option("auto", "run", "Lightning accelerator: auto, cpu, gpu", show_default=True)
+    devices: str | int = _option("auto", "run", "Lightning devices: auto, N", type=_devices)
+    num_nodes: int = _option(1, "run", "nodes for DDP (torchrun / SLURM)", type=int)
+    strategy: str = _option("auto", "run", "Lightning strategy, e.g. ddp")
+    num_workers: int = _option(0, "run", "data-loading processes", show_default=True, type=int)
+    num_threads: int | None = _option(None, "run", "torch CPU threads", type=int)
+    progress: bool = _option(True, "run", "no progress bars", negate=True)
+
+    def to_json(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+
+
+def _default(config_field):
+    return config_field.default_factory() if config_field.default is MISSING else config_field.default
+
+
+def add_train_arguments(groups: dict[str, argparse._ArgumentGroup], *, before: dict | None = None) -> None:
+    """Add one flag per TrainConfig field to the named argument groups (GROUPS' keys). Value flags default
+    to None, so only the options given reach train() and every default stays in TrainConfig.
+
+    before : field name -> function(group) adding arguments just before that field's flag (CLI shortcuts)."""
+    for config_field in fields(TrainConfig):
+        cli = config_field.metadata["cli"]
+        group = groups[cli["group"]]
+        if before and config_field.name in before:
+            before[config_field.name](group)
+        name = config_field.name.replace("_", "-")
+        if cli["negate"]:
+            group.add_argument(f"--no-{name}", dest=config_field.name, action="store_false", default=None,
+                               help=cli["help"])
+            continue
+        help_text = cli["help"]
+        if cli["show_default"]:
+            help_text = f"{help_text} (default {_default(config_field)})"
+        group.add_argument(*(cli["flags"] or (f"--{name}",)), dest=config_field.name, default=None, help=help_text,
+                           **cli["argparse"])
+
+
+def train_options_from_args(args: argparse.Namespace) -> dict:
+    """The TrainConfig fields given on the command line (a flag left out keeps the dataclass default)."""
+    options = {}
+    for config_field in fields(TrainConfig):
+        value = getattr(args, config_field.name)
+        if value is None:
+            continue
+        options[config_field.name] = dict(value) if config_field.name == "hyper" else value
+    return options
+
+
+def make_train_config(**options) -> TrainConfig:
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise InputError(f"unknown training option {unknown[0]!r}; choose from: {', '.join(sorted(known))}")
+    config = TrainConfig(**options)
+    for name in ("epochs", "batch_size"):
+        if getattr(config, name) < 1:
+            raise InputError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(config, name)}")
+    if not config.learning_rate > 0:
+        raise InputError(f"learning rate must be positive, got {config.learning_rate}")
+    if config.crop_size is not None:
+        from binseg._checks import check_frame_size
+
+        check_frame_size(config.crop_size)
+    from binseg.network.build import state_shapes
+
+    state_shapes(config.arch, **config.hyper)  # unknown, out-of-range or too large hyperparameters, before any work
+    if config.pretrained_backbone is not None and config.arch != "fcn8s":
+        raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
+    return config
