@@ -120,3 +120,15 @@ def test_damaged_torch_files_name_the_file_and_the_fix(tmp_path):
     with pytest.raises(InputError, match=r"cut.pt is not a readable binseg checkpoint \(damaged or not a torch "
                                          r"file: .*\); pass the best.pt written by `binseg train`"):
         load_checkpoint(tmp_path / "cut.pt")
+
+
+def test_a_planted_ckpt_in_a_new_run_folder_is_refused_with_the_folder(toy_data, tmp_path):
+    from binseg.training import train
+
+    marker = tmp_path / "ran"
+    for name in ("best.ckpt", "last.ckpt"):
+        run = tmp_path / name
+        plant_pickle(run / "checkpoints" / name, marker)
+        with pytest.raises(InputError, match="already holds files .*pass --resume .*or a new --out folder"):
+            train(data=[toy_data], out=run, preprocess=PREPROCESS, cache_dir=tmp_path / "c", **TINY)
+    assert not marker.exists() and not (tmp_path / "c").exists()
