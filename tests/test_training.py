@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -231,3 +233,95 @@ def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
             assert torch.allclose(trained[name], tensor, atol=1e-6), name
     with pytest.raises(InputError, match="has hyperparameters"):
         train(out=tmp_path / "other", hyper={"base_channels": 8, "levels": 2}, **options)
+
+
+@pytest.mark.parametrize("hyper, message", [("levels=9", "hyperparameter levels of arch 'unet' must be in 1..6, got 9"),
+                                            ("base_channels=-4", "base_channels of arch 'unet' must be in 1..256"),
+                                            ("base_channels=100000", "must be in 1..256")])
+def test_train_refuses_bad_hyperparameters_before_any_work(toy_data, tmp_path, capsys, hyper, message):
+    from binseg.cli import main
+
+    out = tmp_path / "run"
+    code = main(["train", str(toy_data[1]), "--out", str(out), "--hyper", hyper, "--frame-size", "64",
+                 "--cache-dir", str(tmp_path / "cache"), "--no-progress"])
+    error = capsys.readouterr().err
+    assert code == 2 and message in error and error.count("\n") == 1 and "Traceback" not in error
+    assert not (tmp_path / "cache").exists() and not out.exists()
+
+
+def test_training_into_a_used_folder_is_refused_without_resume(toy_data, tmp_path, capsys):
+    from binseg.cli import main
+
+    out = tmp_path / "run"
+    argv = ["train", str(toy_data[1]), "--out", str(out), "--frame-size", "64", "--pixel-size-rule", "fixed",
+            "--base-channels", "4", "--hyper", "levels=2", "--epochs", "1", "--batch-size", "3",
+            "--cache-dir", str(tmp_path / "cache"), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    first = (out / "best.pt").read_bytes()
+    assert main(argv) == 2
+    error = capsys.readouterr().err
+    assert f"--out {out} already holds files" in error and "pass --resume" in error and "a new --out" in error
+    assert error.count("\n") == 1 and (out / "best.pt").read_bytes() == first
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["best.ckpt", "last.ckpt"]
+    (out / "checkpoints" / "last.ckpt").unlink()
+    assert main(argv + ["--resume"]) == 2
+    assert "--resume needs" in capsys.readouterr().err
+    (tmp_path / "file").write_text("x")
+    assert main(argv[:2] + ["--out", str(tmp_path / "file")] + argv[4:]) == 2
+    assert "must be a folder, got a file" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_two_process_cpu_ddp_exports_once_and_every_rank_exits_0(toy_data, tmp_path):
+    # A user's multi-GPU or multi-node run behaves like this: Lightning re-launches the command once per
+    # extra rank (here 1), each trains on its shard, and only rank 0 may export and print.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import binseg
+    from binseg.network.checkpoint import load_checkpoint
+
+    source = str(Path(binseg.__file__).parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [source, os.environ.get("PYTHONPATH")])),
+           "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "binseg.cli", "train", str(toy_data[1]), "--out", str(out), "--frame-size", "64",
+         "--pixel-size-rule", "fixed", "--base-channels", "4", "--hyper", "levels=2", "--epochs", "1",
+         "--batch-size", "3", "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--accelerator", "cpu",
+         "--devices", "2", "--strategy", "ddp", "--num-threads", "1"],
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Starting with 2 processes" in result.stderr  # Lightning's word that both ranks joined
+    assert "binseg train: error" not in result.stderr and "Traceback" not in result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("best unet checkpoint") and str(out / "best.pt") in lines[0]
+    assert load_checkpoint(out / "best.pt").meta["epoch"] == 0 and (out / "train.json").is_file()
+
+
+def test_each_training_option_is_declared_once_and_reaches_train_config():
+    import argparse
+    from dataclasses import fields
+
+    from binseg.cli import build_parser
+    from binseg.training.options import TrainConfig, make_train_config, train_options_from_args
+
+    parser = build_parser()
+    (subparsers,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    train_parser = subparsers.choices["train"]
+    dests = {action.dest for action in train_parser._actions}
+    assert {f.name for f in fields(TrainConfig)} <= dests  # one flag per field, derived from the dataclass
+    base = ["train", "data", "--out", "run"]
+    assert train_options_from_args(parser.parse_args(base)) == {}  # defaults stay in TrainConfig
+    args = parser.parse_args(base + ["--no-augment", "--lr", "0.5", "--devices", "2", "--hyper", "levels=2",
+                                     "--hyper", "separable=true", "--resume", "--cache-dir", "c", "--arch", "pcnn"])
+    assert train_options_from_args(args) == {"augment": False, "learning_rate": 0.5, "devices": 2, "resume": True,
+                                             "hyper": {"levels": 2, "separable": True}, "cache_dir": Path("c"),
+                                             "arch": "pcnn"}
+    config = make_train_config(**{**train_options_from_args(args), "arch": "unet"})
+    assert config.augment is False and config.context is True and config.epochs == 350
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + ["--loss", "dice"])

@@ -8,97 +8,28 @@ import io
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.utilities import rank_zero_only
 
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
+from binseg.training.options import TrainConfig, make_train_config
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every training option and its default (paper: Adam, learning rate 1e-5, batch 12, 350 epochs).
-
-    arch, hyper : the network (binseg.network.build); hyper defaults are the builder's.
-    crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
-    augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
-    gain, tilt : height augmentation (see training.dataset.Augmentation).
-    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
-    max_minutes : stop after this wall time (the best checkpoint so far is kept).
-    init_from : a binseg checkpoint whose weights start the run (fine-tuning, e.g. the shipped model on a
-        cell's own auto-labelled scans); its arch and hyperparameters must match.
-    cache_dir : where preprocessed frames are cached; None = ~/.cache/binseg/frames.
-    resume : continue from <out>/checkpoints/last.ckpt when it exists.
-    accelerator, devices, num_nodes, strategy : Lightning Trainer device flags.
-    """
-
-    arch: str = "unet"
-    hyper: dict = field(default_factory=dict)
-    epochs: int = 350
-    batch_size: int = 12
-    learning_rate: float = 1e-5
-    loss: str = "class_mean"
-    val_fraction: float = 0.1
-    split_file: Path | None = None
-    seed: int = 0
-    crop_size: int | None = None
-    augment: bool = True
-    scale: float = 0.1
-    noise_std: float = 0.02
-    dropout: float = 0.02
-    gain: float = 0.5
-    tilt: float = 0.3
-    context: bool = True
-    patch_pixels: int = 1024
-    max_minutes: float | None = None
-    cache_dir: Path | None = None
-    resume: bool = False
-    pretrained_backbone: Path | None = None
-    init_from: Path | None = None
-    accelerator: str = "auto"
-    devices: str | int = "auto"
-    num_nodes: int = 1
-    strategy: str = "auto"
-    num_workers: int = 0
-    num_threads: int | None = None
-    progress: bool = True
-
-    def to_json(self) -> dict:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
-
-
-def make_train_config(**options) -> TrainConfig:
-    known = {f.name for f in fields(TrainConfig)}
-    unknown = sorted(set(options) - known)
-    if unknown:
-        raise InputError(f"unknown training option {unknown[0]!r}; choose from: {', '.join(sorted(known))}")
-    config = TrainConfig(**options)
-    for name in ("epochs", "batch_size"):
-        if getattr(config, name) < 1:
-            raise InputError(f"{name.replace('_', ' ')} must be at least 1, got {getattr(config, name)}")
-    if not config.learning_rate > 0:
-        raise InputError(f"learning rate must be positive, got {config.learning_rate}")
-    if config.crop_size is not None:
-        from binseg._checks import check_frame_size
-
-        check_frame_size(config.crop_size)
-    if config.pretrained_backbone is not None and config.arch != "fcn8s":
-        raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
-    return config
-
-
-def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(), **options) -> Path:
-    """Train a network on one or more labelled datasets and return the path of the best checkpoint.
+def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = PreprocessConfig(),
+          **options) -> Path | None:
+    """Train a network on one or more labelled datasets and return the path of the best checkpoint (None on
+    the ranks other than 0 of a distributed run, which return once rank 0 has written it).
 
     data : dataset folders (binseg layout or a PhoXi example folder), mixed into one training set.
     out : run folder: best.pt, last.pt (self-describing, see binseg.network.checkpoint), checkpoints/
         (Lightning .ckpt, for --resume), logs/ (CSV, TensorBoard when installed), curves.png, train.json.
     preprocess : the core preprocessing; stored in the checkpoint so inference sees the same frames.
-    options : TrainConfig fields.
+    options : TrainConfig fields (binseg.training.options).
     """
     config = make_train_config(**options)
     if config.crop_size is not None and config.crop_size > preprocess.frame_size:
@@ -116,6 +47,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     sources = frames.list_scan_sources([Path(d) for d in data])
     train_sources, val_sources = frames.split_sources(sources, val_fraction=config.val_fraction, seed=config.seed,
                                                       split_file=config.split_file)
+    if rank_zero_only.rank == 0:  # the other ranks start when rank 0 may already be writing into out
+        _check_run_folder(out, resume=config.resume)
     if config.context:
         train_sources = frames.vary_context(train_sources, seed=config.seed)
     train_paths = frames.prepare_frames(train_sources, preprocess, config.cache_dir, progress=config.progress,
@@ -153,33 +86,54 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
 
     checkpoints = out / "checkpoints"
     last_ckpt = checkpoints / "last.ckpt"
+    resume_from = last_ckpt if config.resume and last_ckpt.is_file() else None
+    if resume_from is not None:
+        # Refused here with a clear message when it is not plain data; Lightning then reads it weights-only too.
+        _read_lightning_checkpoint(resume_from)
+    saver = L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
+                                                mode="min", save_top_k=1, save_last=True)
     trainer = L.Trainer(
         max_epochs=config.epochs, max_time={"minutes": config.max_minutes} if config.max_minutes else None,
         accelerator=config.accelerator, devices=config.devices, num_nodes=config.num_nodes,
         strategy=config.strategy, logger=_loggers(out), enable_progress_bar=config.progress,
-        callbacks=[L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
-                                                       mode="min", save_top_k=1, save_last=True),
-                   _EpochCallback(train_set, out / "curves.png")],
+        callbacks=[saver, _EpochCallback(train_set, out / "curves.png")],
         log_every_n_steps=max(1, min(50, len(train_loader))), num_sanity_val_steps=0,
         enable_model_summary=False)
     try:
-        trainer.fit(module, train_loader, val_loader,
-                    ckpt_path=last_ckpt if config.resume and last_ckpt.is_file() else None)
+        trainer.fit(module, train_loader, val_loader, ckpt_path=resume_from, weights_only=True)
     except (RuntimeError, MemoryError) as error:
         if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
             raise
         raise InputError(f"training ran out of memory on {preprocess.frame_size}-pixel frames with batch size "
                          f"{config.batch_size}; lower --batch-size, --crop-size or --frame-size") from None
+    # Rank 0 alone exports and reports; the other ranks wait at a barrier until its files are written, so
+    # every process of a DDP job ends after the run is complete (and none reads a best.pt not there yet).
     if not trainer.is_global_zero:
-        return out / "best.pt"
+        trainer.strategy.barrier("binseg-export")
+        return None
+    try:
+        return _export_run(trainer, saver, out, module, config, hyper, preprocess, train_sources, val_sources,
+                           started)
+    finally:
+        trainer.strategy.barrier("binseg-export")
+
+
+def _export_run(trainer, saver, out: Path, module, config: TrainConfig, hyper: dict, preprocess: PreprocessConfig,
+                train_sources, val_sources, started: float) -> Path:
+    """best.pt, last.pt and train.json from the checkpoints this run's ModelCheckpoint wrote."""
+    from binseg.training import dataset as frames
 
     meta = {"training": {"train": frames.summarize_sources(train_sources),
                          "val": frames.summarize_sources(val_sources),
                          "val_scans": [s.key for s in val_sources],
                          "config": config.to_json(), "epochs_run": trainer.current_epoch,
                          "wall_minutes": round((time.time() - started) / 60, 2)}}
-    best = _export_lightning_checkpoint(checkpoints / "best.ckpt", out / "best.pt", module, hyper, preprocess, meta)
-    _export_lightning_checkpoint(last_ckpt, out / "last.pt", module, hyper, preprocess, meta)
+    if not saver.best_model_path:
+        raise InputError(f"training stopped before its first epoch ended, so there is no model to write; raise "
+                         f"--max-minutes (got {config.max_minutes})")
+    best = _export_lightning_checkpoint(Path(saver.best_model_path), out / "best.pt", module, hyper, preprocess,
+                                        meta)
+    _export_lightning_checkpoint(Path(saver.last_model_path), out / "last.pt", module, hyper, preprocess, meta)
     from binseg.io.atomic import atomic_write_json
 
     atomic_write_json(out / "train.json", {"preprocess": preprocess.to_json(), "arch": config.arch,
@@ -190,21 +144,49 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
 def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, preprocess: PreprocessConfig,
                                  meta: dict) -> Path:
     """Lightning .ckpt -> binseg checkpoint (weights + everything needed to use them)."""
-    import torch
-
     from binseg.network.build import create_model
     from binseg.network.checkpoint import save_checkpoint
 
     arch = module.hparams["arch"]
     model = create_model(arch, **hyper)
-    record = torch.load(ckpt, map_location="cpu", weights_only=False)  # our own file, written just now
+    record = _read_lightning_checkpoint(ckpt)
     state = {k[len("model."):]: v for k, v in record["state_dict"].items() if k.startswith("model.")}
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError:
+        raise InputError(f"Lightning checkpoint {ckpt} holds weights of another network than this run's "
+                         f"{arch} {hyper}; train into a new --out folder") from None
     callback = next((v for k, v in record.get("callbacks", {}).items() if "ModelCheckpoint" in k), {})
     score = callback.get("best_model_score")
     meta = {**meta, "epoch": record.get("epoch"), "global_step": record.get("global_step"),
             "best_val_loss": None if score is None else float(score)}
     return save_checkpoint(target, model, arch=arch, hyper=hyper, preprocess=preprocess, meta=meta)
+
+
+def _check_run_folder(out: Path, *, resume: bool) -> None:
+    """A new run needs an empty or new folder: Lightning would write best-v1.ckpt beside an old best.ckpt, and
+    best.pt, curves and logs of two runs would mix. A resumed run needs the folder's last.ckpt."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} must be a folder, got a file; pass a new --out folder")
+    used = out.is_dir() and any(out.iterdir())
+    if used and not resume:
+        raise InputError(f"--out {out} already holds files (an earlier run?); pass --resume to continue that run "
+                         "from its checkpoints/last.ckpt, or a new --out folder")
+    if used and resume and not (out / "checkpoints" / "last.ckpt").is_file():
+        raise InputError(f"--resume needs {out / 'checkpoints' / 'last.ckpt'}, which does not exist; pass the "
+                         "--out folder of the run to continue, or drop --resume and pass a new --out folder")
+
+
+def _read_lightning_checkpoint(ckpt: Path) -> dict:
+    """A Lightning .ckpt as plain data (weights-only: a planted pickle is refused, never run)."""
+    from binseg.network.torchfile import load_plain_torch_file
+
+    record = load_plain_torch_file(ckpt, what="Lightning checkpoint",
+                                   hint="delete it, or train into a new --out folder")
+    if not isinstance(record, dict) or not isinstance(record.get("state_dict"), dict):
+        raise InputError(f"Lightning checkpoint {ckpt} must hold a state_dict, got a foreign torch file; delete "
+                         "it, or train into a new --out folder")
+    return record
 
 
 def _loggers(out: Path) -> list:
