@@ -207,4 +207,18 @@ def test_atomic_writes_leave_no_temp_file_and_usual_permissions(tmp_path):
     path = atomic.atomic_write_bytes(tmp_path / "a" / "file.bin", b"123")
     assert path.read_bytes() == b"123"
     assert [p.name for p in path.parent.iterdir()] == ["file.bin"]
-    assert (path.stat().st_mode & 0o777) == 0o666 & ~atomic._UMASK  # as open() would make it, not 0600
+    with open(tmp_path / "plain.bin", "wb") as file:
+        file.write(b"1")
+    # as open() would make it, not mkstemp's 0600
+    assert (path.stat().st_mode & 0o777) == ((tmp_path / "plain.bin").stat().st_mode & 0o777)
+
+
+def test_importing_atomic_leaves_the_umask_alone():
+    import subprocess
+    import sys
+
+    # A fresh interpreter with an unusual umask: importing binseg.io must not touch it.
+    code = ("import os; os.umask(0o027); import binseg.io.atomic; import binseg.segment; "
+            "print(oct(os.umask(0o022)))")
+    output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert output.strip() == "0o27"

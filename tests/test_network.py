@@ -165,7 +165,9 @@ def test_predict_logits_and_mask_accept_numpy_and_single_frames():
 def test_logits_to_mask_threshold():
     logits = np.zeros((2, 1, 3), np.float32)
     logits[1, 0] = [-1.0, 0.0, 1.0]  # workpiece probabilities 0.27, 0.5, 0.73
-    assert logits_to_mask(logits).tolist() == [[False, True, True]]
+    # A tie is background: the decision rule is argmax's (first maximum wins), as in training's metrics.
+    assert logits_to_mask(logits).tolist() == [[False, False, True]]
+    assert np.array_equal(logits_to_mask(logits), torch.from_numpy(logits).argmax(dim=0).numpy() == 1)
     assert logits_to_mask(logits, threshold=0.6).tolist() == [[False, False, True]]
 
 

@@ -10,6 +10,23 @@ class InputError(ValueError):
     """Bad input from a user (a file, an array, an option): the message says what and how to fix it."""
 
 
+class FrameFitError(InputError):
+    """The cloud (or roi) cannot fit the network frame at any allowed pixel size."""
+
+
+class GridSizeError(InputError):
+    """The projection grid would need more cells than binseg allocates (the cloud or roi is too large for
+    the pixel size)."""
+
+
+class UnitsError(InputError):
+    """The cloud's size says its coordinates are not metres (e.g. millimetres read as metres)."""
+
+
+class NetworkMemoryError(InputError):
+    """The network ran out of memory on a frame."""
+
+
 def check_frame_size(frame_size: int, stride: int = 32) -> int:
     """
     >>> check_frame_size(512)

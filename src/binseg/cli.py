@@ -14,7 +14,9 @@ from binseg._checks import InputError
 
 #: Modules with a register(subparsers) function, in the order the help lists them.
 COMMAND_MODULES = (
-    "binseg.commands",
+    "binseg.projection.command",
+    "binseg.segment",
+    "binseg.demo",
     "binseg.autolabel.command",
     "binseg.relabel.command",
     "binseg.simulation.command",

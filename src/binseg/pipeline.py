@@ -1,11 +1,16 @@
 """The whole chain on arrays: cloud -> depth map (1) -> filled (2) -> frame (3) -> standardized (4) ->
-network mask -> labels on the points (5). Training and inference both call preprocess(), so they can
-never drift apart."""
+network mask -> labels on the points (5).
+
+Training and inference both call preprocess(), so they can never drift apart; `segment`, `evaluate`,
+`demo` and the Python API (binseg.segment.Segmenter) all go from a cloud to labels through segment_cloud(),
+with one decision rule (logits_to_frame_mask) and one frame -> cells -> points mapping
+(frame_mask_to_cells, then projection.mask_to_labels)."""
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -14,7 +19,7 @@ from binseg.config import PreprocessConfig
 from binseg.filling import fill_holes
 from binseg.framing import fit_frame, standardize
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
-from binseg.types import BACKGROUND, IGNORE, DepthMap, Framing, PointCloud
+from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,17 +98,90 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig())
                         frame_labels=frame_labels, timings_ms=timings)
 
 
-def frame_mask_to_labels(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
-    """Stage 5: (s, s) bool/uint8 mask in the frame -> (N,) uint8 point labels in input order.
+def logits_to_frame_mask(logits: np.ndarray) -> np.ndarray:
+    """The decision rule: (..., 2, s, s) logits -> (..., s, s) bool, workpiece where its logit is strictly
+    larger than the background's.
 
-    Cells cropped out of the frame and points that were never projected get BACKGROUND.
+    Strict, so that a tie goes to background: the same answer as argmax (first maximum wins), which training
+    reports its validation IoU with, and the conservative one for a robot (a pixel the network cannot decide
+    on is not picked).
+
+    >>> logits_to_frame_mask(np.array([[[0.0, 1.0, 2.0]], [[0.0, 2.0, 1.0]]])).tolist()
+    [[False, True, False]]
     """
+    logits = np.asarray(logits)
+    return logits[..., WORKPIECE, :, :] > logits[..., BACKGROUND, :, :]
+
+
+def frame_mask_to_cells(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
+    """(s, s) bool/uint8 frame mask -> (rows, cols) bool mask on the projection grid; cells cropped out
+    of the frame are background."""
     frame_mask = np.asarray(frame_mask)
     size = prepared.framing.frame_size
     if frame_mask.shape != (size, size):
         raise InputError(f"mask shape {frame_mask.shape} does not match the frame {size}x{size}")
-    cell_mask = prepared.framing.from_frame(frame_mask.astype(np.uint8), fill_value=BACKGROUND)
-    return mask_to_labels(cell_mask, prepared.depth_map)
+    return prepared.framing.from_frame(frame_mask.astype(bool), fill_value=False)
+
+
+def frame_mask_to_labels(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
+    """Stage 5: (s, s) bool/uint8 mask in the frame -> (N,) uint8 point labels in input order.
+
+    Cells cropped out of the frame, points outside the grid and missing points get BACKGROUND.
+    """
+    return mask_to_labels(frame_mask_to_cells(frame_mask, prepared), prepared.depth_map)
+
+
+@dataclass(frozen=True, eq=False)
+class Segmentation:
+    """The answer for one cloud.
+
+    labels : (N,) uint8 BACKGROUND / WORKPIECE, one per input point in input order; missing points (NaN) and
+        points outside the grid are BACKGROUND.
+    frame_mask : (s, s) bool workpiece mask in the network frame (what the pixel metrics compare).
+    cell_mask : (rows, cols) bool workpiece mask on the projection grid.
+    prepared : the network input and the grid <-> point correspondence.
+    num_missing : points without three finite coordinates. num_outside : finite points outside the grid
+        (stray points beyond the cloud's robust extent, or outside the roi).
+    timings_ms : per-stage wall times (project, fill, frame, network, back_map).
+    """
+
+    labels: np.ndarray
+    frame_mask: np.ndarray
+    cell_mask: np.ndarray
+    prepared: Preprocessed
+    num_missing: int = 0
+    num_outside: int = 0
+    timings_ms: dict = field(default_factory=dict)
+
+    @property
+    def num_workpiece(self) -> int:
+        return int((self.labels == WORKPIECE).sum())
+
+
+def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
+                  config: PreprocessConfig = PreprocessConfig()) -> Segmentation:
+    """Cloud -> labels on its points: the one inference path.
+
+    predict_logits : (B, 1, s, s) float32 standardized frames -> (B, 2, s, s) logits (a torch model through
+        binseg.network.predict.predict_logits, or an onnxruntime session); binseg.segment.Segmenter holds one.
+    config : the model's preprocessing (PreprocessConfig saved in its checkpoint).
+    """
+    prepared = preprocess(cloud, config)
+    start = time.perf_counter()
+    logits = np.asarray(predict_logits(prepared.network_input[None, None]))
+    size = config.frame_size
+    if logits.shape != (1, 2, size, size):
+        raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")
+    frame_mask = logits_to_frame_mask(logits[0])
+    middle = time.perf_counter()
+    cell_mask = frame_mask_to_cells(frame_mask, prepared)
+    labels = mask_to_labels(cell_mask, prepared.depth_map)
+    end = time.perf_counter()
+    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
+    num_missing = int((~cloud.is_valid).sum())
+    num_outside = int((prepared.depth_map.point_cell < 0).sum()) - num_missing
+    return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
+                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings)
 
 
 def split_cloud(points: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -5,51 +5,56 @@ The robot-cell API: load once, call many times on arrays, no file I/O.
     segmenter = Segmenter.load()          # the shipped default model
     labels = segmenter(points)            # (N,) or (H, W) uint8, 1 = workpiece
 
+Every path from a cloud to labels (this API, `binseg segment`, `binseg evaluate`, `binseg demo`) runs
+binseg.pipeline.segment_cloud; a Segmenter only holds the model and its preprocessing.
+
 Thread safety: a Segmenter is read-only after load(); segment() allocates its own arrays, PyTorch inference
 in inference_mode and onnxruntime's InferenceSession.run are safe to call from several threads. Each call
 already uses all cores, so threads add latency, not throughput: prefer one Segmenter per process.
+
+Threads: loading changes no process-wide setting. With the onnx backend, num_threads is the session's
+own. With the torch backend, PyTorch has only a process-wide thread count, so num_threads is applied for
+the duration of each segment() call and restored afterwards (do not mix it with other torch work running
+in parallel threads of the same process).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from binseg._checks import InputError
+from binseg._checks import FrameFitError, InputError
 from binseg.config import PreprocessConfig
-from binseg.pipeline import Preprocessed, preprocess
-from binseg.projection import mask_to_labels
-from binseg.types import BACKGROUND, WORKPIECE, PointCloud
+from binseg.pipeline import Segmentation, segment_cloud
+from binseg.types import PointCloud
 
 #: The model trained by `make model` and shipped inside the package.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
 BACKENDS = ("torch", "onnx")
 
+__all__ = ["Segmenter", "Segmentation", "DEFAULT_MODEL", "BACKENDS"]
 
-@dataclass(frozen=True, eq=False)
-class Segmentation:
-    """The answer for one scan.
 
-    labels : uint8 BACKGROUND / WORKPIECE, one per input point in input order, shaped like the input's leading
-        dimensions ((N,) or (H, W) for an organized cloud). Missing points (NaN) are BACKGROUND.
-    cell_mask : (rows, cols) bool workpiece mask on the projection grid.
-    prepared : the network input and the grid <-> point correspondence.
-    """
+@contextlib.contextmanager
+def _torch_threads(num_threads: int | None):
+    """torch.set_num_threads for the duration of one call, restored after it."""
+    if not num_threads:
+        yield
+        return
+    import torch
 
-    labels: np.ndarray
-    cell_mask: np.ndarray
-    prepared: Preprocessed
-    num_missing: int
-    timings_ms: dict = field(default_factory=dict)
-
-    @property
-    def num_workpiece(self) -> int:
-        return int((self.labels == WORKPIECE).sum())
+    previous = torch.get_num_threads()
+    torch.set_num_threads(num_threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 class Segmenter:
@@ -66,24 +71,23 @@ class Segmenter:
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",
-             num_threads: int | None = None, pixel_size_rule: str | None = None) -> "Segmenter":
+             num_threads: int | None = None, pixel_size_rule: str | None = None,
+             roi: tuple[float, float, float, float] | None = None) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
+        num_threads : CPU threads of the network (see the module docstring); None = the library's default.
         pixel_size_rule : override the model's rule ("auto" lets a larger bin use a coarser pixel size).
+        roi : (x_min, x_max, y_min, y_max) metres: project only this box (e.g. the bin) instead of the
+            cloud's robust extent; points outside get background.
         """
-        if backend not in BACKENDS:
-            raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        _check_options(backend, num_threads)
         path = Path(model) if model is not None else DEFAULT_MODEL
         if not path.is_file():
             if model is None:
                 raise FileNotFoundError(f"the shipped default model is missing at {path}; reinstall binseg or "
                                         "pass --model, or rebuild it with `make model`")
             raise FileNotFoundError(f"model file not found: {path}")
-        if num_threads:
-            import torch
-
-            torch.set_num_threads(num_threads)
         if path.suffix.lower() == ".onnx":
             if backend != "onnx":
                 raise InputError(f"model {path} is an ONNX file; use --backend onnx, or pass the .pt checkpoint")
@@ -98,64 +102,75 @@ class Segmenter:
         else:
             from binseg.network.checkpoint import load_checkpoint
 
-            loaded = load_checkpoint(path)
-            if getattr(loaded.model, "is_patchwise", False) and backend == "onnx":
-                raise InputError(f"model {path} is the patch-wise baseline, which runs only with --backend torch")
-            config = loaded.preprocess
-            info = {"path": str(path), "arch": loaded.arch, "hyper": loaded.hyper, "meta": loaded.meta}
-            if backend == "onnx":
-                from binseg.network.export import OnnxModel, export_onnx
+            return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
+                                   pixel_size_rule=pixel_size_rule, roi=roi)
+        return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend)
 
-                with tempfile.TemporaryDirectory() as folder:
-                    onnx_path = export_onnx(loaded, Path(folder) / "model.onnx")
-                    runner = OnnxModel(onnx_path, num_threads=num_threads)
-                predict = runner.predict_logits
-            else:
-                from binseg.network.predict import predict_logits
+    @classmethod
+    def from_loaded(cls, loaded, *, backend: str = "torch", num_threads: int | None = None,
+                    pixel_size_rule: str | None = None,
+                    roi: tuple[float, float, float, float] | None = None) -> "Segmenter":
+        """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
+        _check_options(backend, num_threads)
+        path = loaded.path
+        if getattr(loaded.model, "is_patchwise", False) and backend == "onnx":
+            raise InputError(f"model {path} is the patch-wise baseline, which runs only with --backend torch")
+        info = {"path": str(path) if path else None, "arch": loaded.arch, "hyper": loaded.hyper,
+                "meta": loaded.meta, "class_names": list(loaded.class_names)}
+        if backend == "onnx":
+            from binseg.network.export import OnnxModel, export_onnx
 
-                network = loaded.model
+            with tempfile.TemporaryDirectory() as folder:
+                onnx_path = export_onnx(loaded, Path(folder) / "model.onnx")
+                runner = OnnxModel(onnx_path, num_threads=num_threads)
+            predict = runner.predict_logits
+        else:
+            from binseg.network.predict import predict_logits
 
-                def predict(batch):
+            network = loaded.model
+
+            def predict(batch):
+                with _torch_threads(num_threads):
                     return predict_logits(network, batch)
-        if pixel_size_rule is not None:
-            config = replace(config, pixel_size_rule=pixel_size_rule)
-        return cls(predict, config, info=info, backend=backend)
+        return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend)
 
     def segment(self, points) -> Segmentation:
         """Segment one cloud.
 
         points : (N, 3) or organized (H, W, 3) float array — metres, z up (bin floor low); NaN rows are
             missing points. Or a PointCloud.
+        Returns a Segmentation whose labels are shaped like the input's leading dimensions ((N,) or (H, W)).
         """
         start = time.perf_counter()
         cloud, leading_shape = _as_cloud(points)
         try:
-            prepared = preprocess(cloud, self.preprocess_config)
-        except InputError as error:
-            if "does not fit" in str(error):
-                raise InputError(f"{error}. The model's frame is {self.preprocess_config.frame_size} pixels; "
-                                 "crop the scan to the bin (--roi) or use a model trained with a larger frame") from None
-            raise
-        network_start = time.perf_counter()
-        logits = self._predict_logits(prepared.network_input[None, None])[0]
-        frame_mask = logits[WORKPIECE] > logits[BACKGROUND]
-        back_start = time.perf_counter()
-        cell_mask = prepared.framing.from_frame(frame_mask, fill_value=False)
-        labels = mask_to_labels(cell_mask, prepared.depth_map)
-        end = time.perf_counter()
-        timings = {"project": prepared.timings_ms["project"],
-                   "fill": prepared.timings_ms["fill"],
-                   "frame": prepared.timings_ms["frame"],
-                   "network": (back_start - network_start) * 1e3,
-                   "back_map": (end - back_start) * 1e3,
-                   "segment_total": (end - start) * 1e3}
-        num_missing = int((~cloud.is_valid).sum())
-        return Segmentation(labels=labels.reshape(leading_shape), cell_mask=cell_mask, prepared=prepared,
-                            num_missing=num_missing, timings_ms=timings)
+            result = segment_cloud(cloud, self._predict_logits, self.preprocess_config)
+        except FrameFitError as error:
+            raise FrameFitError(f"{error}. The model's frame is {self.preprocess_config.frame_size} pixels; "
+                                "crop the scan to the bin (--roi) or use a model trained with a larger frame") from None
+        timings = dict(result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
+        return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings)
 
     def __call__(self, points) -> np.ndarray:
         """Labels only: uint8, shaped like the input's leading dimensions."""
         return self.segment(points).labels
+
+
+def _check_options(backend: str, num_threads: int | None) -> None:
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if num_threads is not None and (isinstance(num_threads, bool) or int(num_threads) != num_threads
+                                    or num_threads < 1):
+        raise InputError(f"number of threads must be a positive integer, got {num_threads!r}")
+
+
+def _override(config: PreprocessConfig, pixel_size_rule: str | None, roi) -> PreprocessConfig:
+    changes = {}
+    if pixel_size_rule is not None:
+        changes["pixel_size_rule"] = pixel_size_rule
+    if roi is not None:
+        changes["roi"] = tuple(roi)
+    return replace(config, **changes) if changes else config
 
 
 def _as_cloud(points) -> tuple[PointCloud, tuple[int, ...]]:
@@ -167,3 +182,92 @@ def _as_cloud(points) -> tuple[PointCloud, tuple[int, ...]]:
     if array.ndim != 2 or array.shape[1] != 3:
         raise InputError(f"points must have shape (N, 3) or (H, W, 3), got {array.shape}")
     return PointCloud(array), (len(array),)
+
+
+# --- `binseg segment INPUT... --out DIR`: thin handler over Segmenter --------------------------------------
+
+def segment_file(segmenter: Segmenter, path: Path, out: Path, args) -> dict:
+    """Read one cloud file, segment it, write its outputs (binseg.io.outputs) into out; returns the report."""
+    from binseg.cli_args import load_input_cloud
+    from binseg.io.layout import SEGMENT_FILES
+    from binseg.io.outputs import segmentation_outputs, write_outputs
+
+    start = time.perf_counter()
+    cloud = load_input_cloud(path, args)
+    load_ms = (time.perf_counter() - start) * 1e3
+    points = cloud.points.reshape(cloud.organized_shape + (3,)) if cloud.organized_shape else cloud.points
+    result = segmenter.segment(points)
+    timings = {"load": load_ms, **{k: v for k, v in result.timings_ms.items() if k != "segment_total"}}
+    write_start = time.perf_counter()
+    outputs = segmentation_outputs(points, result, input_name=str(path), model_info=segmenter.info,
+                                   timings_ms=timings)
+    report = outputs.pop(SEGMENT_FILES["report"])
+    write_outputs(out, outputs)
+    timings["write"] = (time.perf_counter() - write_start) * 1e3
+    timings["total"] = (time.perf_counter() - start) * 1e3
+    report["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    write_outputs(out, {SEGMENT_FILES["report"]: report})
+    return report
+
+
+def _run_segment(args) -> int:
+    import sys
+
+    from tqdm import tqdm
+
+    from binseg.cli_args import expand_inputs
+
+    files = expand_inputs(args.inputs)
+    segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads,
+                               pixel_size_rule="auto" if args.pixel_size_auto else None,
+                               roi=tuple(args.roi) if args.roi is not None else None)
+    if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
+        report = segment_file(segmenter, files[0], args.out, args)
+        _print_summary(files[0], args.out, report)
+        return 0
+    names = [f.stem for f in files]
+    if len(set(names)) != len(names):
+        names = [f"{i:04d}_{f.stem}" for i, f in enumerate(files)]
+    failed = []
+    for path, name in tqdm(list(zip(files, names)), desc="segment", unit="scan", disable=len(files) < 3):
+        try:
+            report = segment_file(segmenter, path, args.out / name, args)
+        except (InputError, OSError) as error:  # one bad scan must not stop the others
+            failed.append(path)
+            print(f"binseg segment: error: {path}: {error}", file=sys.stderr)
+            continue
+        _print_summary(path, args.out / name, report)
+    if failed:
+        print(f"binseg segment: {len(failed)} of {len(files)} scans failed", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _print_summary(path: Path, out: Path, report: dict) -> None:
+    counts, timings = report["counts"], report["timings_ms"]
+    print(f"{path}: {counts['workpiece_points']} workpiece / {counts['background_points']} background points "
+          f"({counts['missing_points']} missing, {counts['outside_grid_points']} outside the grid) in "
+          f"{timings['total']:.0f} ms (network {timings['network']:.0f} ms) -> {out}")
+
+
+def register(subparsers) -> None:
+    from binseg.cli_args import add_input_arguments, add_roi_argument
+    from binseg.io.layout import SEGMENT_FILES
+
+    parser = subparsers.add_parser(
+        "segment", help="label every point of a scan workpiece or background",
+        description="Segment scans with a trained model (default: the shipped model). Writes per scan "
+                    f"{', '.join(SEGMENT_FILES.values())} (labels: uint8 per input point, input order; counts and "
+                    "per-stage times in ms in the report).")
+    parser.add_argument("inputs", nargs="+", help="cloud files, folders or glob patterns")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (one subfolder per scan if several)")
+    parser.add_argument("--model", type=Path, default=None, help="binseg checkpoint .pt or exported .onnx "
+                                                                 "(default: the shipped model)")
+    parser.add_argument("--backend", choices=BACKENDS, default="torch",
+                        help="inference engine (onnx = onnxruntime on the CPU)")
+    parser.add_argument("--pixel-size-auto", action="store_true",
+                        help="let a bin larger than the model's frame use a coarser listed pixel size")
+    add_roi_argument(parser)
+    parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
+    add_input_arguments(parser)
+    parser.set_defaults(handler=_run_segment)

@@ -16,6 +16,10 @@ BACKGROUND = 0
 WORKPIECE = 1
 IGNORE = 255
 CLASS_NAMES = ("background", "workpiece")
+#: The simulator's per-point semantic classes (cloud.npz "semantic"), by value.
+SEMANTIC_CLASSES = {0: "none", 1: "floor", 2: "bin", 3: "workpiece"}
+#: Length units a file may be in, as metres per unit (read_cloud's --units, CAD files).
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 
 #: Total downsampling of the networks (FCN-8s: five 2x poolings); frame sizes must be a multiple.
 NETWORK_STRIDE = 32
@@ -120,9 +124,11 @@ class Grid:
         [0, 5, 3, -1]
         """
         xy = np.asarray(xy)
-        # float64 so that a 0.5 mm grid 2 m from the origin still rounds exactly.
-        col = np.floor((xy[:, 0] - self.origin_xy[0]) / self.pixel_size + 0.5)
-        row = np.floor((xy[:, 1] - self.origin_xy[1]) / self.pixel_size + 0.5)
+        # float64 so that a 0.5 mm grid 2 m from the origin still rounds exactly: under NumPy 2 a float32
+        # array minus a Python float stays float32, so cast the coordinates first.
+        x, y = xy[:, 0].astype(np.float64), xy[:, 1].astype(np.float64)
+        col = np.floor((x - self.origin_xy[0]) / self.pixel_size + 0.5)
+        row = np.floor((y - self.origin_xy[1]) / self.pixel_size + 0.5)
         rows, cols = self.shape
         with np.errstate(invalid="ignore"):
             inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)

@@ -1,5 +1,5 @@
 """Segmentation metrics from a confusion matrix (rows = ground truth, cols = prediction), per pixel of the
-frame and per point of the cloud (after the mask is mapped back with frame_mask_to_labels). IGNORE-labelled
+frame and per point of the cloud (the labels binseg.pipeline.segment_cloud gives the points). IGNORE-labelled
 pixels/points are left out. A class absent from both truth and prediction has an undefined (NaN) IoU and
 accuracy, and is left out of the means."""
 
@@ -90,15 +90,23 @@ def summarize_confusion(confusion: np.ndarray, class_names=("background", "workp
     }
 
 
+def point_truth(cloud) -> np.ndarray:
+    """(N,) uint8 ground truth of a labelled PointCloud, with IGNORE on its missing (non-finite) points:
+    the points whose labels the point metrics count."""
+    if cloud.labels is None:
+        raise InputError("cloud must carry labels to be evaluated, got a cloud without labels")
+    truth = cloud.labels.copy()
+    truth[~cloud.is_valid] = IGNORE
+    return truth
+
+
 def point_confusion(frame_mask: np.ndarray, prepared, point_labels: np.ndarray) -> np.ndarray:
     """Confusion of the labels that reach the points (what pose estimation sees).
 
     frame_mask : (s, s) bool predicted workpiece mask. prepared : the Preprocessed of the cloud.
-    point_labels : (N,) uint8 ground truth in input order; IGNORE and never-projected (NaN) points are left out.
+    point_labels : (N,) uint8 ground truth in input order; IGNORE points are left out. Points that were never
+    projected get BACKGROUND, as `segment` labels them (pass IGNORE for missing points: see point_truth).
     """
     from binseg.pipeline import frame_mask_to_labels
 
-    predicted = frame_mask_to_labels(frame_mask, prepared)
-    truth = np.asarray(point_labels).reshape(-1).copy()
-    truth[prepared.depth_map.point_cell < 0] = IGNORE
-    return confusion_matrix(predicted, truth)
+    return confusion_matrix(frame_mask_to_labels(frame_mask, prepared), np.asarray(point_labels).reshape(-1))

@@ -1,6 +1,7 @@
-"""Whole-dataset evaluation of a checkpoint: every scan goes through the checkpoint's own preprocessing,
-the network and back to the points (the `segment` path); per-scan and overall pixel and point metrics,
-timings, and overlay pictures of the worst scans. evaluate_model -> dict; write_report -> files."""
+"""Whole-dataset evaluation of a model: every scan goes through binseg.pipeline.segment_cloud, the one path
+`segment` takes (the model's own preprocessing, the network, the decision rule, back to the points); per-scan
+and overall pixel and point metrics, timings, and overlay pictures of the worst scans.
+evaluate_model -> dict; write_report -> files."""
 
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from binseg._checks import InputError
-from binseg.evaluation.metrics import confusion_matrix, summarize_confusion
-from binseg.types import IGNORE, PointCloud
+from binseg.evaluation.metrics import confusion_matrix, point_truth, summarize_confusion
+from binseg.types import CLASS_NAMES, PointCloud
 
 log = logging.getLogger(__name__)
 ERROR_RGB = {"false_positive": (240, 60, 40), "false_negative": (40, 120, 250)}
@@ -29,23 +30,25 @@ def _error_picture(filled: np.ndarray, truth: np.ndarray, prediction: np.ndarray
     return picture[::-1].copy()
 
 
-def evaluate_model(loaded, data: list[Path], *, num_worst: int = 4, progress: bool = True) -> tuple[dict, list]:
-    """Evaluate a LoadedModel on labelled dataset folders.
+def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: bool = True) -> tuple[dict, list]:
+    """Evaluate a model on labelled dataset folders.
 
+    model : a binseg.segment.Segmenter, or a LoadedModel (run with the torch backend).
     Returns (report, worst): report is JSON-ready (overall metrics, per_scan list, timings); worst is a list of
     (scan key, mean IoU, (rows, cols, 3) uint8 picture: truth | prediction | errors) for the num_worst scans
     with the lowest point-level mean IoU.
     """
     from tqdm import tqdm
 
-    from binseg.network.predict import predict_mask
     from binseg.pictures import overlay_labels, side_by_side
-    from binseg.pipeline import frame_mask_to_labels, preprocess
+    from binseg.segment import Segmenter
     from binseg.training.dataset import list_scan_sources
 
+    segmenter = model if isinstance(model, Segmenter) else Segmenter.from_loaded(model)
+    config = segmenter.preprocess_config
     sources = list_scan_sources([Path(d) for d in data])
-    size = loaded.preprocess.frame_size
-    predict_mask(loaded.model, np.zeros((size, size), np.float32))  # warm-up, kept out of the timings
+    size = config.frame_size
+    segmenter._predict_logits(np.zeros((1, 1, size, size), np.float32))  # warm-up, kept out of the timings
     pixel_total, point_total = np.zeros((2, 2), np.int64), np.zeros((2, 2), np.int64)
     per_scan, worst, timings = [], [], []
     for order, source in enumerate(tqdm(sources, desc="evaluating", unit="scan", disable=not progress)):
@@ -53,41 +56,35 @@ def evaluate_model(loaded, data: list[Path], *, num_worst: int = 4, progress: bo
         if scan.labels is None:
             raise InputError(f"scan {source.key} has no labels; evaluation needs ground truth for every scan")
         cloud = PointCloud(scan.flat_points, labels=scan.flat_labels)
-        start = time.perf_counter()
-        prepared = preprocess(cloud, loaded.preprocess)
-        middle = time.perf_counter()
-        mask = predict_mask(loaded.model, prepared.network_input)
-        network_end = time.perf_counter()
-        point_labels = frame_mask_to_labels(mask, prepared)
-        end = time.perf_counter()
-        timings.append((middle - start, network_end - middle, end - network_end))
+        result = segmenter.segment(cloud)
+        prepared = result.prepared
+        timings.append([result.timings_ms[k] / 1e3 for k in ("project", "fill", "frame", "network", "back_map")])
 
-        pixel_confusion = confusion_matrix(mask, prepared.frame_labels)
-        truth = cloud.labels.copy()
-        truth[prepared.depth_map.point_cell < 0] = IGNORE  # never projected: NaN returns / outside the roi
-        point_confusion = confusion_matrix(point_labels, truth)
+        pixel_confusion = confusion_matrix(result.frame_mask, prepared.frame_labels)
+        point_confusion = confusion_matrix(result.labels, point_truth(cloud))
         pixel_total += pixel_confusion
         point_total += point_confusion
         pixel, point = summarize_confusion(pixel_confusion), summarize_confusion(point_confusion)
         per_scan.append({"scan": source.key, "mean_iou": pixel["mean_iou"], "iou": pixel["iou"],
                          "pixel_accuracy": pixel["pixel_accuracy"], "point_mean_iou": point["mean_iou"],
-                         "point_iou": point["iou"], "ms": round((end - start) * 1e3, 2),
+                         "point_iou": point["iou"], "ms": round(sum(timings[-1]) * 1e3, 2),
                          "pixel_size_m": prepared.depth_map.grid.pixel_size})
         score = point["mean_iou"] if point["mean_iou"] is not None else 1.0
         if num_worst > 0:
-            cell_prediction = prepared.framing.from_frame(mask.astype(np.uint8), fill_value=0)
+            cell_prediction = result.cell_mask.astype(np.uint8)
             if len(worst) < num_worst or -score > worst[0][0]:
                 picture = side_by_side([overlay_labels(prepared.filled, prepared.cell_labels),
                                         overlay_labels(prepared.filled, cell_prediction),
                                         _error_picture(prepared.filled, prepared.cell_labels, cell_prediction)])
                 entry = (-score, order, source.key, picture)
                 (heapq.heappush if len(worst) < num_worst else heapq.heapreplace)(worst, entry)
-    seconds = np.asarray(timings)
-    pixel, point = summarize_confusion(pixel_total, loaded.class_names), summarize_confusion(point_total,
-                                                                                             loaded.class_names)
+    seconds = np.asarray(timings).reshape(-1, 5)
+    seconds = np.stack([seconds[:, :3].sum(axis=1), seconds[:, 3], seconds[:, 4]], axis=1)
+    class_names = tuple(segmenter.info.get("class_names", CLASS_NAMES))
+    pixel, point = summarize_confusion(pixel_total, class_names), summarize_confusion(point_total, class_names)
     report = {
-        "model": str(loaded.path) if loaded.path else None, "arch": loaded.arch, "hyper": loaded.hyper,
-        "preprocess": loaded.preprocess.to_json(), "data": [str(d) for d in data], "num_scans": len(sources),
+        "model": segmenter.info.get("path"), "arch": segmenter.info.get("arch"),
+        "hyper": segmenter.info.get("hyper"), "backend": segmenter.backend, "preprocess": config.to_json(), "data": [str(d) for d in data], "num_scans": len(sources),
         **{key: pixel[key] for key in ("pixel_accuracy", "mean_pixel_accuracy", "class_accuracy", "iou", "mean_iou",
                                        "confusion")},
         "point_accuracy": point["pixel_accuracy"], "point_iou": point["iou"], "point_mean_iou": point["mean_iou"],
@@ -98,7 +95,9 @@ def evaluate_model(loaded, data: list[Path], *, num_worst: int = 4, progress: bo
         "ms_breakdown": {name: round(float(seconds[:, i].mean() * 1e3), 2)
                          for i, name in enumerate(("preprocess", "network", "labels_to_points"))},
         "metric_notes": "pixel metrics over frame pixels with a label (IGNORE and padding left out); point metrics "
-                        "over projected points with a label; overall = from the summed confusion matrices",
+                        "over the labelled points with finite coordinates, with the labels `segment` writes "
+                        "(points outside the grid count as background); overall = from the summed confusion "
+                        "matrices",
         "per_scan": per_scan,
     }
     ordered = sorted(worst, key=lambda item: (item[0], -item[1]), reverse=True)

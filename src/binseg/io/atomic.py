@@ -5,28 +5,36 @@ from __future__ import annotations
 import io
 import json
 import os
-import tempfile
+import secrets
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 
-# mkstemp creates files readable by their owner only; give them the permissions a plain open() would.
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+def _create_temp(folder: Path, name: str) -> tuple[int, str]:
+    """A new, exclusive temp file beside the target. Opened with mode 0o666 so that the kernel applies the
+    process's umask, as a plain open() would (mkstemp's 0o600 would make every output owner-only, and
+    reading the umask means setting it, which is process-wide and races with other threads)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        temp = os.path.join(folder, f".{name}.{secrets.token_hex(6)}.tmp")
+        try:
+            return os.open(temp, flags, 0o666), temp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not create a temporary file in {folder}")
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    handle, temp = _create_temp(path.parent, path.name)
     try:
         with os.fdopen(handle, "wb") as file:
             file.write(data)
             file.flush()
             os.fsync(file.fileno())
-        os.chmod(temp, 0o666 & ~_UMASK)
         os.replace(temp, path)
     except BaseException:
         if os.path.exists(temp):

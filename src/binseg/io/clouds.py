@@ -15,9 +15,8 @@ import numpy as np
 from binseg._checks import InputError, check_depth_image
 from binseg.io.atomic import atomic_write_bytes
 from binseg.io.camera import Intrinsics, check_transform, depth_to_points, read_extrinsics, read_intrinsics
-from binseg.types import PointCloud
+from binseg.types import UNITS, PointCloud
 
-UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 FRAMES = ("auto", "world", "camera")
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".xyzn", ".pts", ".txt", ".csv", ".png")
 #: Rotation by 180 degrees about the camera x axis: camera (x right, y down, z forward) -> a z-up frame

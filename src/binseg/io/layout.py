@@ -34,12 +34,21 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io.atomic import atomic_write_json, atomic_write_npz
-from binseg.types import BACKGROUND, CLASS_NAMES, IGNORE, WORKPIECE
+from binseg.types import BACKGROUND, CLASS_NAMES, IGNORE, SEMANTIC_CLASSES, WORKPIECE
 
 FORMAT_NAME = "binseg-dataset"
 FORMAT_VERSION = 1
-SEMANTIC_CLASSES = {0: "none", 1: "floor", 2: "bin", 3: "workpiece"}
 LABEL_SOURCES = ("sim", "auto", "manual")
+SCANS_FOLDER = "scans"
+SPLITS_FOLDER = "splits"
+EMPTY_BINS_FOLDER = "empty_bins"
+
+#: What `binseg project` writes into its --out folder.
+PROJECT_FILES = {"depth": "depth.png", "preview": "preview.png", "frame": "frame.npy", "summary": "projection.json"}
+#: What `binseg segment` writes per scan (and `binseg demo` into its folder, with DEMO_TRUTH_FILE).
+SEGMENT_FILES = {"workpiece": "workpiece.ply", "background": "background.ply", "labels": "labels.npy",
+                 "mask": "mask.png", "overlay": "overlay.png", "report": "report.json"}
+DEMO_TRUTH_FILE = "truth_vs_prediction.png"
 
 
 def dataset_json_path(dataset: Path) -> Path:
@@ -47,7 +56,7 @@ def dataset_json_path(dataset: Path) -> Path:
 
 
 def scans_root(dataset: Path) -> Path:
-    return Path(dataset) / "scans"
+    return Path(dataset) / SCANS_FOLDER
 
 
 def scan_dir(dataset: Path, scan_id: int) -> Path:
@@ -71,7 +80,7 @@ LABEL_MAP_SOURCES = ("auto", "manual")
 
 def empty_bin_cloud_path(dataset: Path, bin_id: str) -> Path:
     """The merged empty-bin reference of auto-labelling: points (M, 3) float32."""
-    return Path(dataset) / "empty_bins" / bin_id / "cloud.npz"
+    return cloud_path(Path(dataset) / EMPTY_BINS_FOLDER / bin_id)
 
 
 def label_map_path(scan_folder: Path, source: str) -> Path:
@@ -86,7 +95,7 @@ def scan_json_path(scan_folder: Path) -> Path:
 
 
 def split_path(dataset: Path, split: str) -> Path:
-    return Path(dataset) / "splits" / f"{split}.txt"
+    return Path(dataset) / SPLITS_FOLDER / f"{split}.txt"
 
 
 @dataclass(eq=False)

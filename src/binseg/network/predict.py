@@ -7,8 +7,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from binseg._checks import InputError
-from binseg.types import WORKPIECE
+from binseg._checks import InputError, NetworkMemoryError
+from binseg.pipeline import logits_to_frame_mask
+from binseg.types import BACKGROUND, WORKPIECE
 
 
 def _as_batch(batch) -> tuple[torch.Tensor, bool]:
@@ -42,23 +43,25 @@ def predict_logits(model: nn.Module, batch) -> np.ndarray:
     try:
         with torch.inference_mode():
             logits = run_model(model, tensor.to(device)).float().cpu().numpy()
-    except (RuntimeError, MemoryError) as error:
-        if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
-            raise
+    except (torch.OutOfMemoryError, MemoryError):
         size = tuple(tensor.shape[-2:])
-        raise InputError(f"the network ran out of memory on a {size[0]}x{size[1]} frame (batch {len(tensor)}); "
+        raise NetworkMemoryError(f"the network ran out of memory on a {size[0]}x{size[1]} frame (batch {len(tensor)}); "
                          "lower --frame-size (with a larger --pixel-size) or the batch size") from None
     return logits[0] if single else logits
 
 
 def logits_to_mask(logits: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
-    """(..., 2, s, s) logits -> (..., s, s) bool: workpiece probability (softmax) >= threshold."""
+    """(..., 2, s, s) logits -> (..., s, s) bool workpiece mask.
+
+    threshold 0.5 is binseg's decision rule (pipeline.logits_to_frame_mask: workpiece logit strictly larger,
+    as argmax); another threshold t marks workpiece where the softmax probability is strictly above t.
+    """
     logits = np.asarray(logits, dtype=np.float32)
-    # softmax over two classes == sigmoid of the logit difference
-    difference = logits[..., WORKPIECE, :, :] - logits[..., 1 - WORKPIECE, :, :]
     if threshold == 0.5:
-        return difference >= 0
-    return 1.0 / (1.0 + np.exp(-difference)) >= threshold
+        return logits_to_frame_mask(logits)
+    # softmax over two classes == sigmoid of the logit difference
+    difference = logits[..., WORKPIECE, :, :] - logits[..., BACKGROUND, :, :]
+    return 1.0 / (1.0 + np.exp(-difference)) > threshold
 
 
 def predict_mask(model: nn.Module, batch, *, threshold: float = 0.5) -> np.ndarray:

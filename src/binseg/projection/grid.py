@@ -1,4 +1,9 @@
-"""Grid construction: the resolution factor r (pixel size) and the XY extent of the depth map."""
+"""Grid construction: the resolution factor r (pixel size) and the XY extent of the depth map.
+
+The extent is the roi when one is given, else the robust extent of the points (robust_extent): stray points
+(flying pixels, reflections) never decide the grid, and points outside it are not projected (they get
+background). The grid is bounded (MAX_GRID_CELLS), and a cloud far larger than any bin is refused with a
+hint at its units."""
 
 from __future__ import annotations
 
@@ -6,12 +11,20 @@ import math
 
 import numpy as np
 
-from binseg._checks import InputError, check_frame_size
+from binseg._checks import FrameFitError, GridSizeError, InputError, UnitsError, check_frame_size
 from binseg.types import Grid, finite_rows
 
 #: Candidate pixel sizes for the "auto" rule, metres (0.5 mm ... 10 mm).
 PIXEL_SIZE_CHOICES = (0.0005, 0.001, 0.0015, 0.002, 0.0025, 0.003, 0.004, 0.005, 0.006, 0.008, 0.010)
 PIXEL_SIZE_RULES = ("paper", "auto", "fixed")
+#: Most cells a grid may have (16.7 M, 4096 x 4096; about 0.3 GB of depth map and bookkeeping).
+MAX_GRID_CELLS = 4096 * 4096
+#: A robot cell's view is a few metres; a cloud wider than this is in other units (or not one scene).
+MAX_SCENE_EXTENT_M = 50.0
+#: robust_extent's coarse occupancy grid: this many cells across the central span of the points.
+_COARSE_CELLS = 64
+#: A group of touching coarse cells with fewer than this fraction of the points is stray, not scene.
+_MIN_COMPONENT_FRACTION = 0.01
 
 
 def _cells_needed(extent: float, pixel_size: float) -> int:
@@ -49,35 +62,94 @@ def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.0
         if max(_cells_needed(width, candidate), _cells_needed(height, candidate)) <= frame_size:
             return float(candidate)
     largest = max(PIXEL_SIZE_CHOICES)
-    raise InputError(
+    raise FrameFitError(
         f"the cloud spans {width:.3f} x {height:.3f} m, which does not fit a {frame_size}-pixel frame even at "
         f"{largest * 1000:g} mm per pixel; crop the cloud to the bin (--roi), or use a larger --frame-size"
     )
 
 
+def robust_extent(xy: np.ndarray) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) of the dense region of the points, metres: stray points ignored.
+
+    xy : (N, 2) or (N, 3) float ndarray, metres, all rows finite (a third column is ignored).
+
+    The central span (1st-99th percentile) of the points sets a window three spans wide and a coarse
+    occupancy grid on it (span / 64 per cell). Touching occupied cells form groups; the groups holding at
+    least 1 % of the points are the scene, and the extent is the exact bounding box of their points. So a
+    scene's own edge points always count (they touch the scene), and the result is the plain bounding box
+    for a cloud without strays; a flying pixel metres (or centimetres) away is its own tiny group.
+
+    >>> points = np.array([[0.0, 0.0], [0.1, 0.05]] * 50 + [[0.05, 0.02]] * 100 + [[3.0, -2.0]])
+    >>> robust_extent(points)
+    (0.0, 0.1, 0.0, 0.05)
+    """
+    from scipy import ndimage
+
+    xy = np.asarray(xy, dtype=np.float64)[:, :2]
+    low, high = np.percentile(xy, [1, 99], axis=0)
+    span = float((high - low).max())
+    if not span > 0:  # (nearly) all points in one spot: the spot is the scene
+        span = max(float(np.abs(low).max()) * 1e-6, 1e-6)
+    cell = span / _COARSE_CELLS
+    window_low = low - span
+    coarse = np.floor((xy - window_low) / cell)
+    num_cells = int(np.ceil((high - low).max() / cell)) + 2 * _COARSE_CELLS + 1
+    inside = ((coarse >= 0) & (coarse < num_cells)).all(axis=1)
+    coarse = coarse[inside].astype(np.int64)
+    counts = np.bincount(coarse[:, 1] * num_cells + coarse[:, 0], minlength=num_cells * num_cells)
+    groups, num_groups = ndimage.label(counts.reshape(num_cells, num_cells) > 0, structure=np.ones((3, 3), bool))
+    group_of_point = groups[coarse[:, 1], coarse[:, 0]]
+    points_per_group = np.bincount(group_of_point, minlength=num_groups + 1)
+    is_scene_group = points_per_group >= _MIN_COMPONENT_FRACTION * len(xy)
+    is_scene_group[0] = False
+    if not is_scene_group.any():  # no dense region at all: keep the most populated group
+        is_scene_group[np.argmax(points_per_group[1:]) + 1] = True
+    scene = xy[inside][is_scene_group[group_of_point]]
+    return (float(scene[:, 0].min()), float(scene[:, 0].max()), float(scene[:, 1].min()), float(scene[:, 1].max()))
+
+
+def _check_scene_size(width: float, height: float, source: str) -> None:
+    if max(width, height) > MAX_SCENE_EXTENT_M:
+        raise UnitsError(
+            f"the {source} spans {width:.4g} x {height:.4g} m, more than any robot cell's view "
+            f"({MAX_SCENE_EXTENT_M:g} m); if the file is in millimetres give --units mm (or --units cm / inch), "
+            "or crop it with --roi XMIN XMAX YMIN YMAX in metres")
+
+
 def fit_grid(points: np.ndarray, *, pixel_size: float = 0.001, frame_size: int = 800, rule: str = "paper",
              roi: tuple[float, float, float, float] | None = None) -> Grid:
-    """The grid covering the XY bounding box of the finite points (or the roi), at the chosen pixel size.
+    """The grid covering the robust XY extent of the finite points (or the roi), at the chosen pixel size.
 
     points : (N, 3) float ndarray — metres, z up; NaN rows are ignored.
-    roi : (x_min, x_max, y_min, y_max) metres, or None for the bounding box of the points.
+    roi : (x_min, x_max, y_min, y_max) metres, or None for the robust extent of the points (robust_extent:
+        their bounding box without stray points).
+    Raises UnitsError for a scene wider than MAX_SCENE_EXTENT_M, GridSizeError for more than MAX_GRID_CELLS
+    cells, FrameFitError when the "auto" rule finds no listed size that fits the frame.
 
     >>> g = fit_grid(np.array([[0.0, 0.0, 0.0], [0.004, 0.002, 1.0]]), pixel_size=0.001, frame_size=32)
     >>> g.shape, g.origin_xy
     ((3, 5), (0.0, 0.0))
     """
     if roi is None:
+        points = np.asarray(points)
         is_finite = finite_rows(points)
         if not is_finite.any():
             raise InputError("points must contain at least one finite point, got none")
-        finite = points if is_finite.all() else points[is_finite]
-        x_min, x_max = float(finite[:, 0].min()), float(finite[:, 0].max())
-        y_min, y_max = float(finite[:, 1].min()), float(finite[:, 1].max())
+        x_min, x_max, y_min, y_max = robust_extent(points if is_finite.all() else points[is_finite])
+        source = "cloud"
     else:
+        if len(roi) != 4 or not np.isfinite(np.asarray(roi, dtype=np.float64)).all():
+            raise InputError(f"roi must be 4 finite numbers (x_min, x_max, y_min, y_max), got {roi}")
         x_min, x_max, y_min, y_max = (float(v) for v in roi)
         if not (x_max > x_min and y_max > y_min):
             raise InputError(f"roi must be (x_min, x_max, y_min, y_max) with max > min, got {roi}")
-    x_min, x_max, y_min, y_max = (float(v) for v in (x_min, x_max, y_min, y_max))
+        source = "roi"
+    _check_scene_size(x_max - x_min, y_max - y_min, source)
     size = choose_pixel_size((x_max - x_min, y_max - y_min), pixel_size=pixel_size, frame_size=frame_size, rule=rule)
     shape = (_cells_needed(y_max - y_min, size), _cells_needed(x_max - x_min, size))
+    if shape[0] * shape[1] > MAX_GRID_CELLS:
+        raise GridSizeError(
+            f"the {source} spans {x_max - x_min:.4g} x {y_max - y_min:.4g} m, which needs {shape[0]} x {shape[1]} "
+            f"cells at {size * 1000:g} mm per pixel (at most {MAX_GRID_CELLS} allowed); give a larger "
+            "--pixel-size, crop with --roi XMIN XMAX YMIN YMAX, or check --units")
     return Grid(origin_xy=(x_min, y_min), pixel_size=size, shape=shape)

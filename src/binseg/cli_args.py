@@ -1,0 +1,104 @@
+"""Argparse helpers shared by the commands that read scans (project, segment, autolabel, train, ...): input
+options and loading, preprocessing options, input expansion. Each command's handler lives with its stage."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+from dataclasses import replace
+from pathlib import Path
+
+from binseg._checks import InputError
+from binseg.io.clouds import CLOUD_SUFFIXES, FRAMES, UNITS
+
+__all__ = ["add_input_arguments", "load_input_cloud", "add_preprocess_arguments", "preprocess_config_from_args",
+           "add_roi_argument", "expand_inputs"]
+
+
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options every command that reads a scan shares (project, segment, ...)."""
+    group = parser.add_argument_group("input")
+    group.add_argument("--intrinsics", type=Path, help="pinhole intrinsics JSON (fx, fy, cx, cy) for depth images")
+    group.add_argument("--extrinsics", type=Path, help="camera-to-world 4x4 transform (JSON, NPY or text), metres")
+    group.add_argument("--units", choices=tuple(UNITS), default="m", help="units of the file (default m)")
+    group.add_argument("--frame", choices=FRAMES, default="auto",
+                       help="world: z already up; camera: camera-frame cloud looking down (distance becomes "
+                            "height); auto: camera for depth images without extrinsics (default)")
+    group.add_argument("--depth-scale", type=float, default=0.001, help="metres per count of a 16-bit depth PNG")
+
+
+def load_input_cloud(path: Path, args):
+    """read_cloud with the options of add_input_arguments."""
+    from binseg.io.clouds import read_cloud
+
+    return read_cloud(path, intrinsics=args.intrinsics, extrinsics=args.extrinsics, units=args.units,
+                      frame=args.frame, depth_scale=args.depth_scale)
+
+
+def add_roi_argument(parser) -> None:
+    parser.add_argument("--roi", type=float, nargs=4, metavar=("XMIN", "XMAX", "YMIN", "YMAX"), default=None,
+                        help="project only this XY box (metres, after --units and --extrinsics), e.g. the bin, "
+                             "instead of the robust extent of the cloud; points outside get background")
+
+
+def add_preprocess_arguments(parser: argparse.ArgumentParser) -> None:
+    from binseg.config import PreprocessConfig
+
+    defaults = PreprocessConfig()
+    group = parser.add_argument_group("preprocessing")
+    group.add_argument("--pixel-size", default=None, metavar="MM|auto",
+                       help=f"resolution factor r in millimetres (default {defaults.pixel_size * 1000:g}, with the "
+                            "paper's 2r rule), or 'auto' for the smallest listed size that fits the frame")
+    group.add_argument("--pixel-size-rule", choices=("paper", "auto", "fixed"), default=None,
+                       help="paper: r or 2r when both sides exceed the frame; auto: smallest listed size >= r "
+                            "that fits; fixed: r, crop the rest (default paper)")
+    group.add_argument("--frame-size", type=int, default=None, help=f"network frame side, multiple of 32 (default {defaults.frame_size})")
+    group.add_argument("--fill-kernel", type=int, default=None, help=f"k of blur-k hole filling (default {defaults.fill_kernel})")
+    add_roi_argument(group)
+
+
+def preprocess_config_from_args(args, base=None):
+    """The PreprocessConfig of base (default PreprocessConfig()) with the options of add_preprocess_arguments."""
+    from binseg.config import PreprocessConfig
+
+    config = base or PreprocessConfig()
+    changes = {}
+    if args.pixel_size is not None:
+        if str(args.pixel_size).lower() == "auto":
+            changes["pixel_size_rule"] = "auto"
+        else:
+            try:
+                changes["pixel_size"] = float(args.pixel_size) / 1000
+            except ValueError:
+                raise InputError(f"--pixel-size must be millimetres or 'auto', got {args.pixel_size!r}")
+    if getattr(args, "pixel_size_rule", None) is not None:
+        changes["pixel_size_rule"] = args.pixel_size_rule
+    if args.frame_size is not None:
+        changes["frame_size"] = args.frame_size
+    if args.fill_kernel is not None:
+        changes["fill_kernel"] = args.fill_kernel
+    if args.roi is not None:
+        changes["roi"] = tuple(args.roi)
+    return replace(config, **changes) if changes else config
+
+
+def expand_inputs(inputs: list[str]) -> list[Path]:
+    """Files, folders (their cloud files, sorted) and globs -> a list of files; each must exist."""
+    files: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in CLOUD_SUFFIXES and p.is_file())
+            if not found:
+                raise InputError(f"input folder {path} holds no point-cloud file ({', '.join(CLOUD_SUFFIXES)})")
+            files += found
+        elif any(char in item for char in "*?["):
+            matches = sorted(Path(p) for p in glob.glob(item))
+            if not matches:
+                raise InputError(f"input pattern {item!r} matches no file")
+            files += matches
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"input cloud not found: {path}")
+    return files
