@@ -74,7 +74,7 @@ def robust_extent(xy: np.ndarray) -> tuple[float, float, float, float]:
     xy : (N, 2) or (N, 3) float ndarray, metres, all rows finite (a third column is ignored).
 
     The central span (1st-99th percentile) of the points sets a window three spans wide and a coarse
-    occupancy grid on it (span / 64 per cell). Touching occupied cells form groups; the groups holding at
+    occupancy grid on it (span / 64 per cell, or four point spacings if the points are sparser). Touching occupied cells form groups; the groups holding at
     least 1 % of the points are the scene, and the extent is the exact bounding box of their points. So a
     scene's own edge points always count (they touch the scene), and the result is the plain bounding box
     for a cloud without strays; a flying pixel metres (or centimetres) away is its own tiny group.
@@ -90,10 +90,14 @@ def robust_extent(xy: np.ndarray) -> tuple[float, float, float, float]:
     span = float((high - low).max())
     if not span > 0:  # (nearly) all points in one spot: the spot is the scene
         span = max(float(np.abs(low).max()) * 1e-6, 1e-6)
-    cell = span / _COARSE_CELLS
+    # Coarse cells must be wider than the spacing of the points, or a sparse scene breaks into single points:
+    # a surface of N points over the central box has a spacing of about sqrt(area / N).
+    sides = high - low
+    spacing = float(np.sqrt(max(sides[0], span * 1e-3) * max(sides[1], span * 1e-3) / len(xy)))
+    cell = max(span / _COARSE_CELLS, 4 * spacing)
     window_low = low - span
     coarse = np.floor((xy - window_low) / cell)
-    num_cells = int(np.ceil((high - low).max() / cell)) + 2 * _COARSE_CELLS + 1
+    num_cells = int(np.ceil(3 * span / cell)) + 1
     inside = ((coarse >= 0) & (coarse < num_cells)).all(axis=1)
     coarse = coarse[inside].astype(np.int64)
     counts = np.bincount(coarse[:, 1] * num_cells + coarse[:, 0], minlength=num_cells * num_cells)
