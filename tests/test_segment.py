@@ -1,9 +1,11 @@
-"""Segmenter and `binseg segment`: labels in input order, NaN handling, organized shapes, both backends,
-bad models. A tiny random-weight U-Net stands in for a trained model here (test_default_model.py checks
-the shipped weights)."""
+"""Segmenter and `binseg segment` against a hand-computed truth: a height-rule stand-in model
+(tests/height_rule.py: a real U-Net checkpoint whose answer is known) on a scene of boxes on a floor, through
+both backends; labels in input order, NaN handling, organized shapes, mask.png orientation, --roi,
+--pixel-size-auto, stray points, bad models. test_default_model.py checks the shipped weights."""
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -15,7 +17,178 @@ from binseg.network.build import create_model  # noqa: E402
 from binseg.network.checkpoint import save_checkpoint  # noqa: E402
 from binseg.segment import Segmenter  # noqa: E402
 from binseg.synthetic import make_toy_scene  # noqa: E402
-from binseg.types import BACKGROUND  # noqa: E402
+from binseg.types import BACKGROUND, WORKPIECE  # noqa: E402
+from height_rule import BOX_HEIGHT, BOXES, PIXEL, PREPROCESS, box_scene, save_height_rule_checkpoint  # noqa: E402
+
+BACKEND_NAMES = ["torch", pytest.param("onnx", marks=pytest.mark.skipif(
+    __import__("importlib").util.find_spec("onnxruntime") is None, reason="onnxruntime not installed"))]
+
+
+@pytest.fixture(scope="module")
+def rule_model(tmp_path_factory):
+    return save_height_rule_checkpoint(tmp_path_factory.mktemp("rule") / "rule.pt")
+
+
+@pytest.fixture(scope="module")
+def boxes():
+    return box_scene()
+
+
+@pytest.fixture(scope="module", params=BACKEND_NAMES)
+def segmenter(request, rule_model):
+    return Segmenter.load(rule_model, backend=request.param)
+
+
+def test_labels_equal_the_hand_truth_in_input_order(segmenter, boxes):
+    # The truth: every point on a box is workpiece (the box cells are above the mean height), nothing else.
+    assert 0.05 < boxes.labels.mean() < 0.5
+    result = segmenter.segment(boxes.points)
+    assert result.labels.dtype == np.uint8
+    assert np.array_equal(result.labels, boxes.labels)
+    order = np.random.default_rng(0).permutation(boxes.num_points)
+    assert np.array_equal(segmenter(boxes.points[order]), boxes.labels[order])
+
+
+def test_cell_mask_is_the_boxes_on_the_grid(segmenter, boxes):
+    result = segmenter.segment(boxes.points)
+    grid = result.prepared.depth_map.grid
+    assert grid.origin_xy == (0.0, 0.0) and grid.shape == (41, 51)
+    x, y = grid.cell_centres()
+    expected = np.zeros(grid.shape, bool)
+    for x_min, x_max, y_min, y_max in BOXES:
+        expected |= ((x[None, :] >= x_min - 1e-9) & (x[None, :] <= x_max + 1e-9)
+                     & (y[:, None] >= y_min - 1e-9) & (y[:, None] <= y_max + 1e-9))
+    assert np.array_equal(result.cell_mask, expected)
+
+
+def test_frame_crop_gives_background(rule_model, boxes):
+    # A 32-pixel frame holds 32 of the 51 columns (offset (32 - 51) // 2 = -10) and of the 41 rows (offset
+    # -5): the 10 lowest-x columns (where most of the first box lies), the 9 highest-x ones, the 5 lowest-y
+    # and the 4 highest-y rows are cropped away and labelled background.
+    config = PreprocessConfig(pixel_size=PIXEL, pixel_size_rule="fixed", frame_size=32, fill_kernel=3)
+    segmenter = Segmenter(Segmenter.load(rule_model)._predict_logits, config, info={}, backend="torch")
+    result = segmenter.segment(boxes.points)
+    col = np.round(boxes.points[:, 0] / PIXEL).astype(int)
+    row = np.round(boxes.points[:, 1] / PIXEL).astype(int)
+    in_frame = (col >= 10) & (col < 42) & (row >= 5) & (row < 37)
+    assert result.prepared.framing.offset == (-5, -10)
+    assert 0 < (in_frame & (boxes.labels == WORKPIECE)).sum() < (boxes.labels == WORKPIECE).sum()
+    assert np.array_equal(result.labels, np.where(in_frame, boxes.labels, BACKGROUND))
+
+
+def test_torch_and_onnx_backends_agree_with_the_truth(rule_model, boxes):
+    pytest.importorskip("onnxruntime")
+    for backend in ("torch", "onnx"):
+        assert np.array_equal(Segmenter.load(rule_model, backend=backend)(boxes.points), boxes.labels), backend
+
+
+def test_nan_points_are_background_and_counted(segmenter, boxes):
+    points = boxes.points.copy()
+    points[::7] = np.nan
+    result = segmenter.segment(points)
+    assert result.num_missing == len(points[::7])
+    expected = boxes.labels.copy()
+    expected[::7] = BACKGROUND
+    assert np.array_equal(result.labels, expected)
+
+
+def test_organized_cloud_keeps_its_shape(segmenter, boxes):
+    rows, cols = 41, 51  # box_scene lays its points out row by row (y), so it is an organized cloud
+    labels = segmenter(boxes.points.reshape(rows, cols, 3))
+    assert labels.shape == (rows, cols)
+    assert np.array_equal(labels, boxes.labels.reshape(rows, cols))
+
+
+@pytest.mark.parametrize("distance", [2.0, 4.0, 15.0])
+def test_a_stray_point_changes_neither_grid_nor_labels(segmenter, boxes, distance):
+    clean = segmenter.segment(boxes.points)
+    stray = np.vstack([boxes.points, [[0.05 + distance, 0.04, 0.5]]]).astype(np.float32)
+    result = segmenter.segment(stray)
+    assert result.prepared.depth_map.grid == clean.prepared.depth_map.grid
+    assert np.array_equal(result.labels[:-1], boxes.labels)
+    assert result.labels[-1] == BACKGROUND and result.num_outside == 1
+
+
+def test_segment_command_writes_every_output(tmp_path, rule_model, boxes):
+    np.save(tmp_path / "scan.npy", boxes.points)
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(rule_model), "--out", str(out)]) == 0
+    names = {"workpiece.ply", "background.ply", "labels.npy", "mask.png", "overlay.png", "report.json"}
+    assert names <= {p.name for p in out.iterdir()}
+    report = json.loads((out / "report.json").read_text())
+    labels = np.load(out / "labels.npy")
+    assert np.array_equal(labels, boxes.labels)
+    assert report["counts"]["workpiece_points"] == int((boxes.labels == 1).sum())
+    assert set(report["timings_ms"]) >= {"load", "project", "fill", "network", "back_map", "write", "total"}
+    from binseg.io.clouds import read_cloud
+
+    workpiece = read_cloud(out / "workpiece.ply").points
+    assert len(workpiece) == int((boxes.labels == 1).sum())
+    assert np.allclose(workpiece[:, 2], BOX_HEIGHT)
+
+
+def test_mask_png_is_drawn_with_y_up(tmp_path, rule_model, boxes):
+    np.save(tmp_path / "scan.npy", boxes.points)
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(rule_model), "--out", str(tmp_path)]) == 0
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_UNCHANGED)
+    assert mask.shape == (41, 51) and set(np.unique(mask)) == {0, 255}
+    # The large box spans y 50-76 mm (grid rows 25-38) and x 10-40 mm (cols 5-20); drawn with +y up,
+    # row 0 of the picture is grid row 40, so the box occupies picture rows 40-38=2 .. 40-25=15.
+    picture_rows = np.flatnonzero((mask[:, 5:21] == 255).all(axis=1))
+    assert picture_rows.tolist() == list(range(2, 16))
+    assert (mask[:2] == 0).all() and (mask[-1] == 0).all()
+
+
+def test_segment_roi_limits_the_grid(tmp_path, rule_model, boxes):
+    # Only the right half (x >= 50 mm): the small box is the only workpiece left; points outside are background.
+    np.save(tmp_path / "scan.npy", boxes.points)
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(rule_model), "--out", str(out),
+                 "--roi", "0.05", "0.1", "0", "0.08"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["grid"]["origin_xy"] == [0.05, 0.0] and report["grid"]["shape"] == [41, 26]
+    inside = boxes.points[:, 0] >= 0.05 - PIXEL / 2
+    assert np.array_equal(np.load(out / "labels.npy"), np.where(inside, boxes.labels, BACKGROUND))
+    assert report["counts"]["outside_grid_points"] == int((~inside).sum())
+
+
+def test_pixel_size_auto_lets_a_large_bin_use_coarser_pixels(tmp_path, rule_model):
+    # 0.2 m at the model's fixed 2 mm needs 101 cells > 64; with --pixel-size-auto the smallest listed size
+    # that fits is 4 mm (51 cells; 3 mm would need 68).
+    scene = box_scene(size=(0.2, 0.2), boxes=((0.02, 0.08, 0.12, 0.18),))
+    np.save(tmp_path / "big.npy", scene.points)
+    pixel_sizes = {}
+    for flag in ([], ["--pixel-size-auto"]):
+        out = tmp_path / f"out{len(flag)}"
+        assert main(["segment", str(tmp_path / "big.npy"), "--model", str(rule_model), "--out", str(out), *flag]) == 0
+        pixel_sizes[bool(flag)] = json.loads((out / "report.json").read_text())["grid"]["pixel_size"]
+    assert pixel_sizes == {False: 0.002, True: 0.004}
+
+
+@pytest.mark.parametrize("make_points, extra, message", [
+    # a 740 x 560 mm bin written in millimetres and read as metres
+    (lambda rng: rng.uniform([0, 0, 0], [740, 560, 200], (3000, 3)), [], "--units mm"),
+    (lambda rng: rng.uniform(-1e9, 1e9, (3000, 3)), [], "--units"),
+    (lambda rng: rng.uniform([0, 0, 0], [0.1, 0.08, 0.02], (3000, 3)), ["--pixel-size", "0.001"], "--pixel-size"),
+])
+def test_grids_too_large_are_refused_with_the_option_to_change(tmp_path, capsys, make_points, extra, message):
+    np.save(tmp_path / "scan.npy", make_points(np.random.default_rng(0)).astype(np.float32))
+    out = tmp_path / "out"
+    assert main(["project", str(tmp_path / "scan.npy"), "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_mm_cloud_is_refused_without_units_and_right_with_them(tmp_path, capsys, rule_model, boxes):
+    np.save(tmp_path / "mm.npy", boxes.points * 1000)
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "mm.npy"), "--model", str(rule_model), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--units mm" in err and "Traceback" not in err and not out.exists()
+    assert main(["segment", str(tmp_path / "mm.npy"), "--model", str(rule_model), "--out", str(out),
+                 "--units", "mm"]) == 0
+    assert np.array_equal(np.load(out / "labels.npy"), boxes.labels)
 
 
 @pytest.fixture(scope="module")
@@ -34,62 +207,20 @@ def scene():
     return make_toy_scene(seed=4, bin_size=(0.1, 0.08), num_parts=3, part_size=(0.03, 0.02), spacing=0.0015)
 
 
-def test_labels_follow_shuffled_input(tiny_model, scene):
-    segmenter = Segmenter.load(tiny_model)
-    labels = segmenter(scene.points)
-    assert labels.shape == (scene.num_points,) and labels.dtype == np.uint8
-    order = np.random.default_rng(0).permutation(scene.num_points)
-    assert np.array_equal(segmenter(scene.points[order]), labels[order])
-
-
-def test_nan_points_are_background_and_counted(tiny_model, scene):
-    points = scene.points.copy()
-    points[::7] = np.nan
-    result = Segmenter.load(tiny_model).segment(points)
-    assert result.num_missing == len(points[::7])
-    assert (result.labels[::7] == BACKGROUND).all()
-    # Every other point carries its cell's predicted label.
-    cells = result.prepared.depth_map.point_cell
-    valid = cells >= 0
-    assert np.array_equal(result.labels[valid], result.cell_mask.ravel()[cells[valid]].astype(np.uint8))
-
-
-def test_organized_cloud_keeps_its_shape(tiny_model, scene):
-    points = np.full((60, 80, 3), np.nan, np.float32)
-    points.reshape(-1, 3)[: scene.num_points] = scene.points[: 60 * 80]
-    labels = Segmenter.load(tiny_model)(points)
-    assert labels.shape == (60, 80)
-
-
-def test_torch_and_onnx_backends_agree(tiny_model, scene):
-    pytest.importorskip("onnxruntime")
-    torch_labels = Segmenter.load(tiny_model, backend="torch")(scene.points)
-    onnx_labels = Segmenter.load(tiny_model, backend="onnx")(scene.points)
-    assert (torch_labels == onnx_labels).mean() > 0.999
-
-
-def test_segment_command_writes_every_output(tmp_path, tiny_model, scene):
-    np.save(tmp_path / "scan.npy", scene.points)
+def test_several_inputs_get_one_folder_each(tmp_path, capsys, rule_model, boxes):
+    order = np.random.default_rng(1).permutation(boxes.num_points)
+    np.save(tmp_path / "a.npy", boxes.points)
+    np.save(tmp_path / "b.npy", boxes.points[order])
     out = tmp_path / "out"
-    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(tiny_model), "--out", str(out)]) == 0
-    names = {"workpiece.ply", "background.ply", "labels.npy", "mask.png", "overlay.png", "report.json"}
-    assert names <= {p.name for p in out.iterdir()}
-    report = json.loads((out / "report.json").read_text())
-    labels = np.load(out / "labels.npy")
-    assert labels.shape == (scene.num_points,)
-    assert report["counts"]["workpiece_points"] == int((labels == 1).sum())
-    assert set(report["timings_ms"]) >= {"load", "project", "fill", "network", "back_map", "write", "total"}
-    from binseg.io.clouds import read_cloud
-
-    assert read_cloud(out / "workpiece.ply").num_points == int((labels == 1).sum())
-
-
-def test_several_inputs_get_one_folder_each(tmp_path, tiny_model, scene):
-    for name in ("a", "b"):
-        np.save(tmp_path / f"{name}.npy", scene.points)
-    out = tmp_path / "out"
-    assert main(["segment", str(tmp_path / "*.npy"), "--model", str(tiny_model), "--out", str(out)]) == 0
-    assert (out / "a" / "labels.npy").is_file() and (out / "b" / "report.json").is_file()
+    assert main(["segment", str(tmp_path / "*.npy"), "--model", str(rule_model), "--out", str(out)]) == 0
+    assert np.array_equal(np.load(out / "a" / "labels.npy"), boxes.labels)
+    assert np.array_equal(np.load(out / "b" / "labels.npy"), boxes.labels[order])
+    # A bad scan among good ones: the others are still segmented, the failure reported, the exit code 2.
+    (tmp_path / "c.npy").write_bytes(b"broken")
+    assert main(["segment", str(tmp_path / "*.npy"), "--model", str(rule_model), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "c.npy" in err and "1 of 3 scans failed" in err and "Traceback" not in err
+    assert (tmp_path / "o2" / "a" / "labels.npy").is_file() and (tmp_path / "o2" / "b" / "labels.npy").is_file()
 
 
 def test_bad_models_exit_2_without_output(tmp_path, capsys, scene):
@@ -117,13 +248,13 @@ def test_bin_too_large_for_the_frame(tmp_path, tiny_model, capsys):
     assert not out.exists()
 
 
-def test_exported_onnx_model_segments_like_its_checkpoint(tmp_path, tiny_model, scene, capsys):
+def test_exported_onnx_model_segments_like_its_checkpoint(tmp_path, rule_model, boxes, capsys):
     pytest.importorskip("onnxruntime")
-    onnx_path = tmp_path / "tiny.onnx"
-    assert main(["export", str(tiny_model), "--onnx", str(onnx_path)]) == 0
-    from_onnx = Segmenter.load(onnx_path, backend="onnx")(scene.points)
-    assert (from_onnx == Segmenter.load(tiny_model)(scene.points)).mean() > 0.999
-    np.save(tmp_path / "scan.npy", scene.points)
+    onnx_path = tmp_path / "rule.onnx"
+    assert main(["export", str(rule_model), "--onnx", str(onnx_path)]) == 0
+    from_onnx = Segmenter.load(onnx_path, backend="onnx")(boxes.points)
+    assert np.array_equal(from_onnx, boxes.labels)
+    np.save(tmp_path / "scan.npy", boxes.points)
     out = tmp_path / "out"
     assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--out", str(out)]) == 2
     assert "use --backend onnx" in capsys.readouterr().err and not out.exists()
