@@ -118,3 +118,35 @@ def test_evaluate_runs_on_the_real_phoxi_scans(phoxi_dir, model_file):
     loaded = type(loaded)(model=loaded.model, arch=loaded.arch, hyper=loaded.hyper, preprocess=real)
     report, _ = evaluate_model(loaded, [phoxi_dir], num_worst=0, progress=False)
     assert report["num_scans"] == 3 and 0 <= report["point_mean_iou"] <= 1
+
+
+def test_evaluate_point_figures_equal_those_of_segment_labels(tmp_path):
+    """`evaluate` and `segment` share one inference path: evaluate's point confusion is the one computed from
+    the labels.npy that `segment` writes for the same scans (with a model that makes errors: the height rule
+    labels the bin walls workpiece)."""
+    from height_rule import save_height_rule_checkpoint
+
+    from binseg.evaluation.metrics import summarize_confusion
+
+    rule = save_height_rule_checkpoint(tmp_path / "rule.pt", PreprocessConfig(pixel_size=0.002, frame_size=64,
+                                                                              pixel_size_rule="auto", fill_kernel=3))
+    data = _toy(tmp_path / "toy", 3)
+    assert main(["evaluate", "--model", str(rule), "--data", str(data), "--out", str(tmp_path / "ev"),
+                 "--no-progress"]) == 0
+    report = json.loads((tmp_path / "ev.json").read_text())
+    total = np.zeros((2, 2), np.int64)
+    for index, scan_report in enumerate(report["per_scan"]):
+        scan = data / "scans" / f"{index:06d}" / "cloud.npz"
+        out = tmp_path / f"seg{index}"
+        assert main(["segment", str(scan), "--model", str(rule), "--out", str(out)]) == 0
+        labels = np.load(out / "labels.npy")
+        with np.load(scan) as archive:
+            truth, points = archive["labels"], archive["points"]
+        truth = np.where(np.isfinite(points).all(axis=1), truth, 255)
+        confusion = confusion_matrix(labels, truth)
+        assert scan_report["point_mean_iou"] == pytest.approx(summarize_confusion(confusion)["mean_iou"])
+        total += confusion
+    assert report["point_confusion"] == total.tolist()
+    assert report["point_mean_iou"] == pytest.approx(mean_iou(total))
+    assert 0.3 < report["point_mean_iou"] < 0.95  # the walls are wrong: a figure that can tell bugs apart
+    assert report["point_confusion"] != report["confusion"]  # points are not pixels
