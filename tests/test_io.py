@@ -89,6 +89,19 @@ def test_depth_npy_and_png_in_camera_frame(tmp_path):
     assert np.allclose(from_png.points, cloud.points, equal_nan=True)
 
 
+def test_camera_to_z_up_turns_about_the_camera_x_axis(tmp_path):
+    # A camera looking down: image right (+u) stays +x, image up (-v) becomes +y, distance becomes -z.
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0, "width": 4, "height": 2}))
+    np.save(tmp_path / "depth.npy", np.full((2, 4), 1.5, np.float32))
+    points = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json").points
+    # pixel (row 0, col 1): camera x = (1 - 1.5) * 1.5 / 100 = -0.0075, camera y = (0 - 1) * 1.5 / 100 = -0.015
+    assert np.allclose(points[1], [-0.0075, 0.015, -1.5])
+    # pixel (row 1, col 3): camera x = 0.0225, y = 0 -> a right-handed z-up frame keeps x
+    assert np.allclose(points[7], [0.0225, 0.0, -1.5])
+    turned = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json", frame="world").points
+    assert np.allclose(turned[1], [-0.0075, -0.015, 1.5])  # --frame world: the camera frame unchanged
+
+
 def test_intrinsics_must_match_image(tmp_path):
     (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1, "cy": 1, "width": 640, "height": 480}))
     np.save(tmp_path / "depth.npy", np.ones((2, 4), np.float32))

@@ -43,6 +43,25 @@ def test_output_matches_frame_and_gradients_flow(arch):
     assert any(p.grad.abs().sum() > 0 for p in model.parameters())
 
 
+def test_separable_unet_uses_depthwise_and_pointwise_convolutions():
+    plain = create_model("unet", base_channels=8, levels=2)
+    separable = create_model("unet", base_channels=8, levels=2, separable=True)
+    convs = [m for m in separable.modules() if isinstance(m, torch.nn.Conv2d)]
+    depthwise = [m for m in convs if m.groups > 1]
+    # Every 3x3 block after the stem is depthwise (groups = channels) + 1x1: down 1 (8) + 2 (8, 16),
+    # up 2 (24, 8) -> 5 depthwise convolutions.
+    assert len(depthwise) == 5
+    assert all(m.groups == m.in_channels == m.out_channels and m.kernel_size == (3, 3) for m in depthwise)
+    # Weights by hand: a plain 3x3 block c_in -> c_out has 9 c_in c_out; the separable one 9 c_in + c_in c_out.
+    blocks = [(8, 8), (8, 16), (16, 16), (24, 8), (8, 8)]
+    saving = sum(9 * i * o - (9 * i + i * o) for i, o in blocks)
+    def count(model):
+        return sum(p.numel() for p in model.parameters())
+    assert count(plain) - count(separable) == saving
+    frames = torch.randn(1, 1, 32, 32)
+    assert separable(frames).shape == (1, 2, 32, 32)
+
+
 def test_unet_half_resolution_stem_keeps_the_frame_size():
     model = create_model("unet", base_channels=4, levels=3, stem_stride=2)
     assert model(torch.randn(1, 1, 64, 64)).shape == (1, 2, 64, 64)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from binseg._checks import InputError
+from binseg._checks import FrameFitError, GridSizeError, InputError, UnitsError
 from binseg.projection import (cells_to_labels, choose_pixel_size, cloud_to_depth, fit_grid, labels_to_cells,
                                mask_to_labels)
+from binseg.projection.grid import robust_extent
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, Grid
 
 
@@ -109,3 +110,71 @@ def test_mask_shape_must_match_grid():
         labels_to_cells(np.zeros(5, np.uint8), depth_map)
     with pytest.raises(InputError, match=r"points must have shape \(N, 3\)"):
         cloud_to_depth(np.zeros((4, 2), np.float32), grid)
+
+
+def test_fit_grid_uses_the_roi_not_the_points():
+    points = np.array([[0.0, 0.0, 0.0], [0.5, 0.4, 0.1]], np.float32)
+    grid = fit_grid(points, pixel_size=0.002, frame_size=64, rule="fixed", roi=(0.1, 0.2, 0.05, 0.11))
+    # (0.2 - 0.1) / 0.002 = 50 -> 51 columns; (0.11 - 0.05) / 0.002 = 30 -> 31 rows; origin at the roi's corner
+    assert grid.origin_xy == (0.1, 0.05) and grid.shape == (31, 51)
+    assert grid.cells_of(points).tolist() == [-1, -1]  # both points lie outside the roi
+    with pytest.raises(InputError, match="roi must be"):
+        fit_grid(points, roi=(0.2, 0.1, 0.0, 0.1))
+
+
+def test_cells_of_rounds_in_float64():
+    # 0.5 mm cells 1.5-2.5 m from the origin: float32 arithmetic puts some points in a neighbouring cell.
+    rng = np.random.default_rng(5)
+    points = rng.uniform(1.5, 2.5, (200_000, 3)).astype(np.float32)
+    grid = Grid(origin_xy=(1.5, 1.5), pixel_size=0.0005, shape=(2001, 2001))
+    xy = points[:, :2].astype(np.float64)  # independent float64 computation from the same float32 values
+    col = np.floor((xy[:, 0] - 1.5) / 0.0005 + 0.5).astype(np.int64)
+    row = np.floor((xy[:, 1] - 1.5) / 0.0005 + 0.5).astype(np.int64)
+    assert np.array_equal(grid.cells_of(points), row * 2001 + col)
+
+
+def _bin_points(rng, num=20_000):
+    return rng.uniform([-0.3, -0.2, 0.0], [0.3, 0.2, 0.1], (num, 3)).astype(np.float32)
+
+
+@pytest.mark.parametrize("distance", [0.1, 2.0, 4.0, 15.0, 1e4])
+def test_stray_points_do_not_decide_the_grid(distance):
+    rng = np.random.default_rng(8)
+    points = _bin_points(rng)
+    clean = fit_grid(points, pixel_size=0.002, frame_size=512, rule="fixed")
+    strays = np.array([[0.3 + distance, 0.0, 0.05], [-0.3, -0.2 - distance, 2.0], [0.0, 0.0, 0.0]], np.float32)
+    assert fit_grid(np.vstack([points, strays]), pixel_size=0.002, frame_size=512, rule="fixed") == clean
+    x_min, x_max, y_min, y_max = robust_extent(np.vstack([points, strays]))
+    assert (x_min, x_max) == (float(points[:, 0].min()), float(points[:, 0].max()))
+    assert (y_min, y_max) == (float(points[:, 1].min()), float(points[:, 1].max()))
+
+
+def test_one_percent_outliers_up_to_20_m_leave_the_extent_within_a_coarse_cell():
+    rng = np.random.default_rng(9)
+    points = _bin_points(rng)
+    outliers = rng.uniform([-20, -20, -5], [20, 20, 5], (200, 3)).astype(np.float32)  # 1 %
+    x_min, x_max, y_min, y_max = robust_extent(np.vstack([points, outliers]))
+    # A stray that happens to touch the bin's coarse cells (0.6 m / 64 ~ 1 cm) may widen it by a cell or two.
+    assert x_min == pytest.approx(-0.3, abs=0.02) and x_max == pytest.approx(0.3, abs=0.02)
+    assert y_min == pytest.approx(-0.2, abs=0.02) and y_max == pytest.approx(0.2, abs=0.02)
+
+
+def test_extent_keeps_every_point_of_a_clean_cloud_and_of_two_bins():
+    rng = np.random.default_rng(10)
+    points = _bin_points(rng)
+    second = points + np.float32([1.0, 0.0, 0.0])  # a neighbouring bin 0.4 m away: scene, not stray
+    both = np.vstack([points, second])
+    assert robust_extent(both) == (float(both[:, 0].min()), float(both[:, 0].max()),
+                                   float(both[:, 1].min()), float(both[:, 1].max()))
+
+
+def test_too_many_cells_and_wrong_units_are_refused_by_type():
+    points = _bin_points(np.random.default_rng(11))
+    with pytest.raises(GridSizeError, match="--pixel-size"):
+        fit_grid(points, pixel_size=1e-6, frame_size=512, rule="fixed")
+    with pytest.raises(UnitsError, match="--units mm"):
+        fit_grid(points * 1000, pixel_size=0.002, frame_size=512, rule="fixed")
+    with pytest.raises(GridSizeError):
+        fit_grid(points, pixel_size=1e-5, frame_size=512, rule="fixed", roi=(0, 45, 0, 45))
+    with pytest.raises(FrameFitError, match="does not fit"):
+        fit_grid(points * 30, pixel_size=0.001, frame_size=32, rule="auto")
