@@ -24,7 +24,7 @@ from binseg.autolabel.difference import (EmptyReference, check_alignment, label_
 from binseg.autolabel.files import LabelMapRecord, empty_bin_cloud_path, label_map_path, write_label_map
 from binseg.config import PreprocessConfig
 from binseg.io.atomic import atomic_write_npz
-from binseg.io.layout import Scan, scan_dir, write_dataset_info, write_scan
+from binseg.io.layout import Scan, dataset_json_path, scan_dir, write_dataset_info, write_scan
 from binseg.types import IGNORE
 
 logger = logging.getLogger(__name__)
@@ -122,7 +122,7 @@ def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: 
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"output folder {out} already exists; choose another --out or pass --overwrite")
-    if out.exists() and not (out.is_dir() and ((out / "dataset.json").is_file() or not any(out.iterdir()))):
+    if out.exists() and not (out.is_dir() and (dataset_json_path(out).is_file() or not any(out.iterdir()))):
         # --overwrite replaces a dataset, never a folder of someone's other files.
         raise InputError(f"--out {out} must be a binseg dataset or an empty folder to be overwritten, got a "
                          "folder of other files; choose another --out")
