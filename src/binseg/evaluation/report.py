@@ -14,7 +14,7 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.evaluation.metrics import confusion_matrix, point_truth, summarize_confusion
-from binseg.types import CLASS_NAMES, PointCloud
+from binseg.types import CLASS_NAMES
 
 log = logging.getLogger(__name__)
 ERROR_RGB = {"false_positive": (240, 60, 40), "false_negative": (40, 120, 250)}
@@ -55,7 +55,7 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
         scan = source.read()
         if scan.labels is None:
             raise InputError(f"scan {source.key} has no labels; evaluation needs ground truth for every scan")
-        cloud = PointCloud(scan.flat_points, labels=scan.flat_labels)
+        cloud = scan.to_cloud()
         result = segmenter.segment(cloud)
         prepared = result.prepared
         timings.append([result.timings_ms[k] / 1e3 for k in ("project", "fill", "frame", "network", "back_map")])

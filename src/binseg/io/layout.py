@@ -34,7 +34,7 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io.atomic import atomic_write_json, atomic_write_npz
-from binseg.types import BACKGROUND, CLASS_NAMES, IGNORE, SEMANTIC_CLASSES, WORKPIECE
+from binseg.types import BACKGROUND, CLASS_NAMES, IGNORE, SEMANTIC_CLASSES, WORKPIECE, PointCloud
 
 FORMAT_NAME = "binseg-dataset"
 FORMAT_VERSION = 1
@@ -124,6 +124,10 @@ class Scan:
     @property
     def organized_shape(self) -> tuple[int, int] | None:
         return tuple(self.points.shape[:2]) if self.points.ndim == 3 else None
+
+    def to_cloud(self) -> PointCloud:
+        """The scan's points and labels as the pipeline's PointCloud (flat, organized shape kept)."""
+        return PointCloud(self.flat_points, organized_shape=self.organized_shape, labels=self.flat_labels)
 
 
 def write_dataset_info(dataset: Path, info: dict) -> Path:
