@@ -61,7 +61,7 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
         timings.append([result.timings_ms[k] / 1e3 for k in ("project", "fill", "frame", "network", "back_map")])
 
         pixel_confusion = confusion_matrix(result.frame_mask, prepared.frame_labels)
-        point_confusion = confusion_matrix(result.labels, point_truth(cloud))
+        point_confusion = confusion_matrix(result.labels.reshape(-1), point_truth(cloud))
         pixel_total += pixel_confusion
         point_total += point_confusion
         pixel, point = summarize_confusion(pixel_confusion), summarize_confusion(point_confusion)
