@@ -11,6 +11,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from binseg._checks import InputError  # noqa: E402
 from binseg.cli import main  # noqa: E402
 from binseg.config import PreprocessConfig  # noqa: E402
 from binseg.network.build import create_model  # noqa: E402
@@ -261,3 +262,14 @@ def test_exported_onnx_model_segments_like_its_checkpoint(tmp_path, rule_model, 
     assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--backend", "onnx",
                  "--out", str(out)]) == 0
     assert np.array_equal(np.load(out / "labels.npy"), from_onnx)
+
+
+def test_loading_and_segmenting_leave_torch_threads_alone(rule_model, boxes):
+    before = torch.get_num_threads()
+    wanted = 1 if before != 1 else 2
+    segmenter = Segmenter.load(rule_model, num_threads=wanted)
+    assert torch.get_num_threads() == before  # loading sets nothing process-wide
+    assert np.array_equal(segmenter(boxes.points), boxes.labels)
+    assert torch.get_num_threads() == before  # a call applies its own setting and restores the caller's
+    with pytest.raises(InputError, match="number of threads must be a positive integer"):
+        Segmenter.load(rule_model, num_threads=0)
