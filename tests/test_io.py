@@ -89,6 +89,19 @@ def test_depth_npy_and_png_in_camera_frame(tmp_path):
     assert np.allclose(from_png.points, cloud.points, equal_nan=True)
 
 
+def test_camera_to_z_up_turns_about_the_camera_x_axis(tmp_path):
+    # A camera looking down: image right (+u) stays +x, image up (-v) becomes +y, distance becomes -z.
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0, "width": 4, "height": 2}))
+    np.save(tmp_path / "depth.npy", np.full((2, 4), 1.5, np.float32))
+    points = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json").points
+    # pixel (row 0, col 1): camera x = (1 - 1.5) * 1.5 / 100 = -0.0075, camera y = (0 - 1) * 1.5 / 100 = -0.015
+    assert np.allclose(points[1], [-0.0075, 0.015, -1.5])
+    # pixel (row 1, col 3): camera x = 0.0225, y = 0 -> a right-handed z-up frame keeps x
+    assert np.allclose(points[7], [0.0225, 0.0, -1.5])
+    turned = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json", frame="world").points
+    assert np.allclose(turned[1], [-0.0075, -0.015, 1.5])  # --frame world: the camera frame unchanged
+
+
 def test_intrinsics_must_match_image(tmp_path):
     (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1, "cy": 1, "width": 640, "height": 480}))
     np.save(tmp_path / "depth.npy", np.ones((2, 4), np.float32))
@@ -207,4 +220,18 @@ def test_atomic_writes_leave_no_temp_file_and_usual_permissions(tmp_path):
     path = atomic.atomic_write_bytes(tmp_path / "a" / "file.bin", b"123")
     assert path.read_bytes() == b"123"
     assert [p.name for p in path.parent.iterdir()] == ["file.bin"]
-    assert (path.stat().st_mode & 0o777) == 0o666 & ~atomic._UMASK  # as open() would make it, not 0600
+    with open(tmp_path / "plain.bin", "wb") as file:
+        file.write(b"1")
+    # as open() would make it, not mkstemp's 0600
+    assert (path.stat().st_mode & 0o777) == ((tmp_path / "plain.bin").stat().st_mode & 0o777)
+
+
+def test_importing_atomic_leaves_the_umask_alone():
+    import subprocess
+    import sys
+
+    # A fresh interpreter with an unusual umask: importing binseg.io must not touch it.
+    code = ("import os; os.umask(0o027); import binseg.io.atomic; import binseg.segment; "
+            "print(oct(os.umask(0o022)))")
+    output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert output.strip() == "0o27"
