@@ -1,0 +1,70 @@
+"""A robust XY extent of a cloud: the bounds of its largest dense region, so that sparse stray points
+(flying pixels, reflections metres away) never decide a grid. (N, 3) points in, (x_min, x_max, y_min, y_max) out."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from binseg._checks import InputError
+from binseg.types import finite_rows
+
+#: Most cells per side of the occupancy histogram; fewer for small clouds, so that a cell of the scene
+#: holds about POINTS_PER_CELL points.
+MAX_HISTOGRAM_CELLS = 128
+POINTS_PER_CELL = 12
+
+
+def _dense_bounds(xy: np.ndarray, low: np.ndarray, high: np.ndarray, min_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    num_cells = int(np.clip(np.sqrt(len(xy) / POINTS_PER_CELL), 8, MAX_HISTOGRAM_CELLS))
+    size = np.maximum((high - low) / num_cells, 1e-6)
+    counts, _, _ = np.histogram2d(xy[:, 0], xy[:, 1], bins=num_cells, range=[[low[0], high[0]], [low[1], high[1]]])
+    occupied = counts[counts > 0]
+    # A stray point sits alone in its cell; the scene fills its cells with many points each.
+    dense = counts >= max(2.0, min_fraction * float(np.median(occupied)))
+    # Close one-cell gaps (shadows, holes) so that one surface stays one region.
+    dense = ndimage.binary_closing(dense, iterations=1) | dense
+    labels, num = ndimage.label(dense, structure=np.ones((3, 3)))
+    if num == 0:
+        return low, high
+    # The region holding the most points wins (not the most cells: strays can fill sparse cells).
+    weight = ndimage.sum(counts, labels, index=np.arange(1, num + 1))
+    cols, rows = np.nonzero(labels == 1 + int(np.argmax(weight)))  # histogram2d: axis 0 = x
+    return low + size * np.array([cols.min(), rows.min()]), low + size * np.array([cols.max() + 1, rows.max() + 1])
+
+
+def robust_extent(points: np.ndarray, *, min_fraction: float = 0.05, max_points: int = 200_000) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max), metres, of the largest dense region of a cloud.
+
+    points : (N, 3) or (..., 3) float ndarray, metres, z up; NaN rows are ignored.
+    min_fraction : a histogram cell is dense when it holds at least this fraction of the median occupied
+        cell's count (and at least 2 points).
+    Two passes: a coarse histogram on percentile bounds finds the region, a second one on that region
+    sharpens its edges (to 1/128 of its size for clouds of 200k points).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> plate = np.column_stack([rng.uniform(0, 1, (20000, 2)), np.zeros(20000)])
+    >>> stray = np.array([[15.0, -12.0, 3.0], [-4.0, 0.5, 0.0]])
+    >>> np.allclose(robust_extent(np.concatenate([plate, stray])), [0, 1, 0, 1], atol=0.03)
+    True
+    """
+    points = np.asarray(points)
+    if points.shape[-1] != 3 or not np.issubdtype(points.dtype, np.number):
+        raise InputError(f"points must be a numeric (N, 3) array, got shape {points.shape} and dtype {points.dtype}")
+    points = points.reshape(-1, 3)
+    step = max(1, len(points) // max_points)
+    xy = points[::step][finite_rows(points[::step])][:, :2].astype(np.float64)
+    if len(xy) < 3:
+        raise InputError(f"points must hold at least 3 finite points to find an extent, got {len(xy)}")
+    low, high = np.percentile(xy, [1, 99], axis=0)
+    span = np.maximum(high - low, 1e-3)
+    low, high = low - 0.5 * span, high + 0.5 * span
+    inside = np.all((xy >= low) & (xy <= high), axis=1)
+    low, high = _dense_bounds(xy[inside], low, high, min_fraction)
+    pad = 0.02 * (high - low) + 1e-6
+    low, high = low - pad, high + pad
+    inside = np.all((xy >= low) & (xy <= high), axis=1)
+    low, high = _dense_bounds(xy[inside], low, high, min_fraction)
+    return float(low[0]), float(high[0]), float(low[1]), float(high[1])
