@@ -34,6 +34,8 @@ KINDS = ("bin", "flat_surface")
 MAX_DETECTION_POINTS = 60_000
 #: Flat cells RANSAC draws from; its inliers are then counted over all flat cells.
 MAX_RANSAC_CELLS = 6000
+#: Subsample points per height-image cell, on average over the view.
+POINTS_PER_CELL = 2.0
 #: Most height-image cells per side; the pixel grows for large views.
 MAX_CELLS_PER_SIDE = 256
 
@@ -167,7 +169,11 @@ def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
 
 def _height_image(sample: np.ndarray, extent, *, min_pixel_size: float) -> _HeightImage:
     x_min, x_max, y_min, y_max = extent
-    pixel = max(min_pixel_size, max(x_max - x_min, y_max - y_min) / MAX_CELLS_PER_SIDE)
+    # About POINTS_PER_CELL points per cell (over the whole extent, so more where the scene is): sparser
+    # cells leave the image too full of holes to tell a floor from a wall.
+    spacing = np.sqrt((x_max - x_min) * (y_max - y_min) / max(len(sample), 1))
+    pixel = max(min_pixel_size, spacing * np.sqrt(POINTS_PER_CELL),
+                max(x_max - x_min, y_max - y_min) / MAX_CELLS_PER_SIDE)
     shape = (int(np.ceil((y_max - y_min) / pixel)) + 1, int(np.ceil((x_max - x_min) / pixel)) + 1)
     grid = Grid(origin_xy=(x_min + pixel / 2, y_min + pixel / 2), pixel_size=pixel, shape=shape)
     cell = grid.cells_of(sample)
@@ -178,6 +184,17 @@ def _height_image(sample: np.ndarray, extent, *, min_pixel_size: float) -> _Heig
     np.maximum.at(height, cell[inside], sample[inside, 2])
     height = np.where(np.isfinite(height), height, np.nan).reshape(shape)
     return _HeightImage(grid=grid, height=height, points=sample, point_cell=cell)
+
+
+def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg: float = 30.0) -> np.ndarray:
+    """(rows, cols) bool: measured cells whose measured 3x3 neighbours span less height than a
+    max_slope_deg slope plus the noise allowance (empty neighbours are ignored, so holes keep floors flat)."""
+    finite = np.isfinite(height)
+    kernel = np.ones((3, 3), np.uint8)
+    highest = cv2.dilate(np.where(finite, height, -np.inf).astype(np.float32), kernel)
+    lowest = cv2.erode(np.where(finite, height, np.inf).astype(np.float32), kernel)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return finite & (highest - lowest < 2 * pixel * np.tan(np.radians(max_slope_deg)) + noise)
 
 
 def _plane_height_image(image: _HeightImage, plane: np.ndarray) -> np.ndarray:
@@ -194,12 +211,16 @@ def _flood(passable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return labels, np.unique(edge[edge > 0])
 
 
-def _unseen_outside(height: np.ndarray) -> np.ndarray:
-    """(rows, cols) bool: cells without data connected to the image edge (beyond the field of view, the
-    shadow of a table edge). They lead out of the view; enclosed gaps (a hole in a rim) do not."""
+def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03) -> np.ndarray:
+    """(rows, cols) bool: wide regions without data that reach the image edge (beyond the field of view,
+    the shadow of a table edge). They lead out of the view. Gaps narrower than min_width (metres) do
+    not, nor do enclosed ones: a hole in a rim that meets the thin shadow band outside a wall must not
+    open the bin."""
     missing = ~np.isfinite(height)
-    labels, edge = _flood(missing)
-    return np.isin(labels, edge)
+    radius = max(2, int(np.ceil(min_width / 2 / pixel)))
+    core = ndimage.binary_erosion(missing, iterations=radius, border_value=1)
+    labels, edge = _flood(core)
+    return ndimage.binary_dilation(np.isin(labels, edge), iterations=radius) & missing
 
 
 def _reaches_edge(above: np.ndarray, outside: np.ndarray, level: float, seed: np.ndarray) -> bool:
@@ -316,9 +337,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     timings = {"height_image": (time.perf_counter() - start) * 1e3}
 
     # Flat cells only: walls and part edges would only slow RANSAC down and never give an upward plane.
-    with np.errstate(invalid="ignore"):
-        grad_row, grad_col = np.gradient(height, pixel)
-        is_flat = np.isfinite(height) & (np.hypot(grad_row, grad_col) < np.tan(np.radians(30.0)))
+    is_flat = _flat_cells(height, pixel, noise=plane_tolerance)
     centres = image.centres()
     flat_xyz = np.column_stack([centres[is_flat], height[is_flat]])
     min_cells = max(30, int(min_area / pixel ** 2 / 10))
@@ -329,7 +348,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
         raise InputError("points hold no upward-facing surface (floor, table) to localize a bin on; "
                          "is the cloud z-up (see --frame/--extrinsics)?")
 
-    outside = _unseen_outside(height)
+    outside = _unseen_outside(height, pixel)
     candidates: list[_Candidate] = []
     num_evaluated = 0
     for index, (plane, _) in enumerate(planes):
