@@ -3,7 +3,7 @@ interior outline at rim level, its floor plane and outline, the support plane, a
 surface when the scan holds no bin.
 
 Method, on a subsample and a coarse height image (highest z per cell, 4 mm or coarser):
-1. upward planes by RANSAC (Open3D) among the flat cells: floor, table, rim tops, part tops;
+1. upward planes by RANSAC among the flat cells: floor, table, rim tops, part tops;
 2. for each plane, its largest patches of inlier cells are candidate floors. The spill height of a patch
    is the lowest level at which a flood from it, over cells lower than that level, reaches the edge of
    the view: the rim height. Cells without data block the flood (a hole in a rim never opens a bin),
@@ -32,8 +32,6 @@ from binseg.types import Grid, finite_rows
 KINDS = ("bin", "flat_surface")
 #: Points used for detection; more only cost time (a 4 mm cell then holds several points).
 MAX_DETECTION_POINTS = 60_000
-#: Flat cells RANSAC draws from; its inliers are then counted over all flat cells.
-MAX_RANSAC_CELLS = 6000
 #: Subsample points per height-image cell, on average over the view.
 POINTS_PER_CELL = 2.0
 #: Most height-image cells per side; the pixel grows for large views.
@@ -341,8 +339,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     centres = image.centres()
     flat_xyz = np.column_stack([centres[is_flat], height[is_flat]])
     min_cells = max(30, int(min_area / pixel ** 2 / 10))
-    planes = upward_planes(flat_xyz, threshold=plane_tolerance, min_inliers=min_cells, seed=seed,
-                           max_points=MAX_RANSAC_CELLS)
+    planes = upward_planes(flat_xyz, threshold=plane_tolerance, min_inliers=min_cells, seed=seed)
     timings["planes"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     if not planes:
         raise InputError("points hold no upward-facing surface (floor, table) to localize a bin on; "

@@ -1,4 +1,4 @@
-"""Planes for bin localization: least-squares fits and RANSAC (Open3D) among upward-facing planes.
+"""Planes for bin localization: least-squares fits and RANSAC among upward-facing planes.
 
 A plane is a (4,) float64 array (a, b, c, d) with a unit normal pointing up (c > 0): a point (x, y, z)
 lies at signed height a x + b y + c z + d above it, metres.
@@ -61,35 +61,49 @@ def angle_between_deg(plane_a: np.ndarray, plane_b: np.ndarray) -> float:
 
 def upward_planes(points: np.ndarray, *, threshold: float, max_planes: int = 4, max_tilt_deg: float = 12.0,
                   min_inliers: int = 30, iterations: int = 200, seed: int = 0,
-                  max_points: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Sequential RANSAC (Open3D's segment_plane): the largest planes of a cloud, largest first, keeping
-    those tilted at most max_tilt_deg from horizontal.
+                  max_points: int = 4000) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Sequential RANSAC for near-horizontal planes: the largest planes of a cloud tilted at most
+    max_tilt_deg, largest first.
 
     points : (N, 3) float64, metres, z up. threshold : inlier distance, metres.
-    max_points : RANSAC samples at most this many of the remaining points (evenly); inliers are then
-        counted over all of them.
-    Returns [(plane (4,), inlier (N,) bool)], each inlier set refit by least squares.
-    """
-    import open3d as o3d
+    iterations : hypotheses per plane (three points each); hypotheses tilted more than max_tilt_deg are
+        dropped before counting, so walls never use up a round.
+    max_points : inliers of the hypotheses are counted on at most this many of the remaining points
+        (evenly spaced); the winner's inliers are then taken over all of them and refit by least squares.
+    Returns [(plane (4,), inlier (N,) bool)].
 
-    # segment_plane draws from Open3D's global generator; seed it so a scan always gives one answer.
-    o3d.utility.random.seed(seed)
+    Written in numpy, vectorized over hypotheses: Open3D's segment_plane took 27 ms per plane on 6000
+    points on the 2-core machine, this takes about 1 ms, and it can reject tilted hypotheses up front.
+    """
     points = np.asarray(points, dtype=np.float64)
+    rng = np.random.default_rng(seed)
     is_free = np.ones(len(points), dtype=bool)
+    cos_max = np.cos(np.radians(max_tilt_deg))
     found = []
     for _ in range(max_planes):
         remaining = np.flatnonzero(is_free)
         if len(remaining) < max(min_inliers, 3):
             break
-        step = 1 if max_points is None else max(1, len(remaining) // max_points)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining[::step]]))
-        model, _ = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=iterations)
-        plane = normalize_plane(model)
+        probe = points[remaining[:: max(1, len(remaining) // max_points)]]
+        triples = points[remaining[rng.integers(0, len(remaining), (iterations, 3))]]
+        normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+        norms = np.linalg.norm(normals, axis=1)
+        upward = norms > 0
+        normals[upward] /= norms[upward, None]
+        upward &= np.abs(normals[:, 2]) >= cos_max
+        if not upward.any():
+            break
+        normals = normals[upward] * np.sign(normals[upward, 2:3])
+        offsets = -np.einsum("ij,ij->i", normals, triples[upward, 0])
+        counts = (np.abs(probe @ normals.T + offsets) < threshold).sum(axis=0)
+        best = int(np.argmax(counts))
+        plane = np.append(normals[best], offsets[best])
         inlier = is_free & (np.abs(plane_height(plane, points)) < threshold)
         if inlier.sum() < min_inliers:
             break
-        if plane_tilt_deg(plane) <= max_tilt_deg:
-            plane = fit_plane(points[inlier])
+        plane = fit_plane(points[inlier])
+        inlier = is_free & (np.abs(plane_height(plane, points)) < threshold)
+        if plane_tilt_deg(plane) <= max_tilt_deg and inlier.sum() >= min_inliers:
             found.append((plane, inlier))
         is_free &= ~inlier
     return found

@@ -1,0 +1,166 @@
+"""Bin localization on procedural scenes with exactly known geometry (binseg.localization.scenes)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from binseg._checks import InputError
+from binseg.localization import (BinDetection, Cell, detect_bin, draw_detection, interior_mask, read_cell,
+                                 robust_extent, write_cell)
+from binseg.localization.scenes import ToteScene, bin_truth, make_tote_scene, outline_distance, plane_errors
+from binseg.types import Grid
+
+TOTE = ToteScene(inner_half_xy=(0.25, 0.17), depth=0.18, draft_deg=10.0, corner_radius=0.03,
+                 floor_tilt_deg=(1.5, -2.0), yaw_deg=12.0, centre_xy=(0.05, -0.03), num_parts=6,
+                 camera_offset_xy=(0.1, 0.05), spacing=0.003, hole_fraction=0.01, seed=3)
+
+
+@pytest.fixture(scope="module")
+def tote_points():
+    return make_tote_scene(TOTE)
+
+
+@pytest.fixture(scope="module")
+def tote_detection(tote_points):
+    return detect_bin(tote_points)
+
+
+def _check_against_truth(detection, scene):
+    truth = bin_truth(scene)
+    rim = np.asarray(truth["inner_rim_polygon_xy"])
+    angle, height = plane_errors(detection.floor_plane, np.asarray(truth["floor_plane"]), rim)
+    assert detection.kind == "bin"
+    assert angle < 1.0 and height < 0.005
+    assert outline_distance(detection.inner_polygon_xy, rim) < 0.01
+
+
+def test_tote_floor_plane_and_outline_match_the_truth(tote_detection):
+    _check_against_truth(tote_detection, TOTE)
+    assert abs(tote_detection.rim_z - tote_detection.floor_z - TOTE.depth) < 0.01
+    assert tote_detection.support_plane is not None  # the table is in view
+    # The roi is the outline's bounds plus the 2 cm margin.
+    low, high = tote_detection.inner_polygon_xy.min(axis=0), tote_detection.inner_polygon_xy.max(axis=0)
+    assert np.allclose(tote_detection.roi, [low[0] - 0.02, high[0] + 0.02, low[1] - 0.02, high[1] + 0.02])
+
+
+@pytest.mark.parametrize("scene", [
+    ToteScene(draft_deg=0.0, corner_radius=0.0, num_parts=0, spacing=0.003, seed=1),                 # a plain box
+    ToteScene(draft_deg=18.0, depth=0.3, neighbour=(0.12, 0.15, 0.3), spacing=0.003, seed=2),         # a neighbour
+], ids=["vertical-walls", "sloped-with-neighbour"])
+def test_other_totes(scene):
+    _check_against_truth(detect_bin(make_tote_scene(scene)), scene)
+
+
+def test_one_percent_outliers_up_to_20_m_do_not_change_the_detection(tote_detection):
+    noisy = make_tote_scene(ToteScene(**{**TOTE.__dict__, "stray_fraction": 0.01, "stray_range": 20.0}))
+    detection = detect_bin(noisy)
+    assert outline_distance(detection.inner_polygon_xy, tote_detection.inner_polygon_xy) < 0.005
+    assert np.abs(detection.floor_plane - tote_detection.floor_plane).max() < 1e-3
+
+
+def test_parts_on_a_table_are_a_flat_surface():
+    scene = ToteScene(has_bin=False, num_parts=8, table_half_xy=(0.4, 0.3), spacing=0.004, seed=5)
+    detection = detect_bin(make_tote_scene(scene))
+    assert detection.kind == "flat_surface" and not detection.is_bin
+    angle, height = plane_errors(detection.floor_plane, scene.floor_plane(), np.zeros((1, 2)))
+    assert angle < 1.0 and height < 0.005
+    # The surface outline is the table (0.8 x 0.6 m) within a few cells.
+    size = detection.inner_polygon_xy.max(axis=0) - detection.inner_polygon_xy.min(axis=0)
+    assert np.allclose(size, [0.8, 0.6], atol=0.03)
+
+
+def test_interior_mask_keeps_points_inside_and_above_the_floor(tote_detection, tote_points):
+    plane = tote_detection.floor_plane
+    centre = tote_detection.inner_polygon_xy.mean(axis=0)
+    z_floor = -(centre @ plane[:2] + plane[3]) / plane[2]
+    points = np.array([[*centre, z_floor + 0.05], [*centre, z_floor - 0.02], [centre[0] + 1.0, centre[1], z_floor],
+                       [np.nan, np.nan, np.nan]])
+    assert tote_detection.interior_mask(points).tolist() == [True, False, False, False]
+    # An organized (H, W, 3) array gives an (H, W) mask.
+    assert tote_detection.interior_mask(points.reshape(2, 2, 3)).shape == (2, 2)
+
+
+def test_robust_extent_ignores_strays(tote_points):
+    clean = robust_extent(tote_points)
+    rng = np.random.default_rng(0)
+    stray = rng.uniform(-20, 20, (len(tote_points) // 100, 3)).astype(np.float32)
+    assert np.allclose(robust_extent(np.concatenate([tote_points, stray])), clean, atol=0.02)
+    finite = tote_points[np.isfinite(tote_points[:, 0])]
+    # Every bound lies within 2 cm of the cloud's own bounds (the scene has no strays).
+    assert np.allclose(clean, [finite[:, 0].min(), finite[:, 0].max(), finite[:, 1].min(), finite[:, 1].max()], atol=0.02)
+
+
+def test_detection_json_round_trip(tote_detection):
+    record = json.loads(json.dumps(tote_detection.to_json()))
+    back = BinDetection.from_json(record)
+    assert back.kind == tote_detection.kind and back.roi == pytest.approx(tote_detection.roi)
+    assert np.allclose(back.inner_polygon_xy, tote_detection.inner_polygon_xy, atol=1e-6)
+
+
+def test_cell_round_trip_and_corrupt_files(tmp_path, tote_detection):
+    cell = Cell.from_detection(tote_detection, sources=["empty.npy"], num_points=123)
+    path = write_cell(tmp_path / "cell.json", cell)
+    back = read_cell(path)
+    assert back.version == 1 and back.sources == ("empty.npy",) and back.num_points == 123
+    assert np.allclose(back.floor_plane, cell.floor_plane) and back.rim_z == pytest.approx(cell.rim_z)
+    record = cell.to_json()
+    bad = {"not json": "{", "newer": {**record, "version": 99}, "kind": {**record, "kind": "box"},
+           "plane": {**record, "floor_plane": [0, 0, 2, 0]}, "polygon": {**record, "inner_polygon_xy": [[0, 0], [1, 1]]},
+           "clockwise": {**record, "inner_polygon_xy": record["inner_polygon_xy"][::-1]},
+           "roi": {**record, "roi": [1, 0, 0, 1]}, "rim": {**record, "rim_z": "high"}}
+    for name, value in bad.items():
+        target = tmp_path / f"{name}.json"
+        target.write_text(value if isinstance(value, str) else json.dumps(value))
+        with pytest.raises(InputError, match=str(target)):
+            read_cell(target)
+    with pytest.raises(FileNotFoundError):
+        read_cell(tmp_path / "missing.json")
+
+
+def test_interior_mask_function_rejects_bad_shapes():
+    with pytest.raises(InputError, match="points must"):
+        interior_mask(np.zeros((3, 2)), np.eye(3)[:, :2], np.array([0, 0, 1.0, 0]))
+
+
+def test_detect_bin_rejects_bad_input():
+    with pytest.raises(InputError, match="points must have shape"):
+        detect_bin(np.zeros((10, 2)))
+    with pytest.raises(InputError, match="at least 100 finite points"):
+        detect_bin(np.full((500, 3), np.nan, np.float32))
+
+
+def test_draw_detection_marks_the_outline(tote_detection):
+    x_min, x_max, y_min, y_max = tote_detection.roi
+    pixel = 0.005
+    grid = Grid(origin_xy=(x_min, y_min), pixel_size=pixel,
+                shape=(int((y_max - y_min) / pixel) + 1, int((x_max - x_min) / pixel) + 1))
+    image = np.zeros((grid.shape[0] * 2, grid.shape[1] * 2, 3), np.uint8)
+    drawn = draw_detection(image, grid, tote_detection, draw_roi=False)
+    assert not image.any()  # the input is left untouched
+    green = (drawn[:, :, 1] > 100) & (drawn[:, :, 0] < 100)
+    # The outline's leftmost vertex lands on a green picture pixel (+y up: row counted from the bottom).
+    vertex = tote_detection.inner_polygon_xy[np.argmin(tote_detection.inner_polygon_xy[:, 0])]
+    col = int(round(((vertex[0] - grid.origin_xy[0]) / pixel + 0.5) * 2 - 0.5))
+    row = image.shape[0] - 1 - int(round(((vertex[1] - grid.origin_xy[1]) / pixel + 0.5) * 2 - 0.5))
+    assert green[row - 2:row + 3, col - 2:col + 3].any()
+    with pytest.raises(ValueError, match="whole multiple"):
+        draw_detection(np.zeros((7, 7, 3), np.uint8), grid, tote_detection)
+
+
+def test_cell_command_end_to_end(tmp_path, tote_points, capsys):
+    from binseg.cli import main
+
+    scans = []
+    for index in range(2):  # two halves of the scan, merged by the command
+        path = tmp_path / f"empty_{index}.npy"
+        np.save(path, tote_points[index::2])
+        scans.append(str(path))
+    out, overlay = tmp_path / "cell.json", tmp_path / "cell.png"
+    assert main(["cell", "--empty", *scans, "--out", str(out), "--overlay", str(overlay)]) == 0
+    cell = read_cell(out)
+    assert cell.kind == "bin" and len(cell.sources) == 2
+    assert outline_distance(cell.inner_polygon_xy, np.asarray(bin_truth(TOTE)["inner_rim_polygon_xy"])) < 0.01
+    assert overlay.stat().st_size > 1000
+    assert "bin interior" in capsys.readouterr().out
+    assert main(["cell", "--empty", str(tmp_path / "none.npy"), "--out", str(out)]) == 2
