@@ -181,7 +181,19 @@ def _height_image(sample: np.ndarray, extent, *, min_pixel_size: float) -> _Heig
     height = np.full(grid.num_cells, -np.inf)
     np.maximum.at(height, cell[inside], sample[inside, 2])
     height = np.where(np.isfinite(height), height, np.nan).reshape(shape)
-    return _HeightImage(grid=grid, height=height, points=sample, point_cell=cell)
+    return _HeightImage(grid=grid, height=_drop_spikes(height), points=sample, point_cell=cell)
+
+
+def _drop_spikes(height: np.ndarray, *, jump: float = 0.02) -> np.ndarray:
+    """Cells more than `jump` (metres) above all eight neighbours, or with no measured neighbour, become
+    empty: one stray point per cell (a flying pixel, a reflection) would otherwise stand as a post."""
+    ring = np.ones((3, 3), np.uint8)
+    ring[1, 1] = 0
+    neighbours = cv2.dilate(np.where(np.isfinite(height), height, -np.inf).astype(np.float32), ring)
+    with np.errstate(invalid="ignore"):
+        spike = np.isfinite(height) & ~(height <= neighbours + jump)
+    return np.where(spike, np.nan, height)
+
 
 
 def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg: float = 30.0) -> np.ndarray:
