@@ -40,6 +40,7 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="torch", choices=("torch", "onnx"))
+    parser.add_argument("--localize", action="store_true", help="detect the bin in each scan (segment --localize)")
     args = parser.parse_args()
     if not args.data.exists():
         raise SystemExit(f"real scans not found at {args.data}: pass --data DIR (a dataset or a PhoXi folder)")
@@ -47,9 +48,10 @@ def main() -> None:
     from binseg.io.layout import read_dataset_scans
     from binseg.segment import Segmenter
 
-    segmenter = Segmenter.load(args.model, backend=args.backend)
+    segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize)
     scans = read_dataset_scans(args.data)
-    print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans)\n")
+    print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
+          f"localize: {segmenter.localize}\n")
     print("| scan | points | workpiece share | background IoU | workpiece IoU | mean IoU | ms |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     total = np.zeros((2, 2), dtype=np.int64)

@@ -9,7 +9,7 @@ with one decision rule (logits_to_frame_mask) and one frame -> cells -> points m
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -143,6 +143,7 @@ class Segmentation:
     num_missing : points without three finite coordinates. num_outside : finite points outside the grid
         (stray points beyond the cloud's robust extent, or outside the roi).
     timings_ms : per-stage wall times (project, fill, frame, network, back_map).
+    region : the bin interior the labels were limited to (a binseg.localization Cell or BinDetection), or None.
     """
 
     labels: np.ndarray
@@ -152,6 +153,7 @@ class Segmentation:
     num_missing: int = 0
     num_outside: int = 0
     timings_ms: dict = field(default_factory=dict)
+    region: object | None = None
 
     @property
     def num_workpiece(self) -> int:
@@ -159,13 +161,18 @@ class Segmentation:
 
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
-                  config: PreprocessConfig = PreprocessConfig()) -> Segmentation:
+                  config: PreprocessConfig = PreprocessConfig(), *, region=None) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, 1, s, s) float32 standardized frames -> (B, 2, s, s) logits (a torch model through
         binseg.network.predict.predict_logits, or an onnxruntime session); binseg.segment.Segmenter holds one.
     config : the model's preprocessing (PreprocessConfig saved in its checkpoint).
+    region : a bin interior (anything with .roi and .interior_mask(points), e.g. binseg.localization's Cell or
+        BinDetection). The grid covers its roi (unless config has a roi of its own) and every point and cell
+        outside the interior is background: walls, rim and whatever stands around the bin.
     """
+    if region is not None and config.roi is None:
+        config = replace(config, roi=tuple(float(v) for v in region.roi))
     prepared = preprocess(cloud, config)
     start = time.perf_counter()
     logits = np.asarray(predict_logits(prepared.network_input[None, None]))
@@ -175,13 +182,26 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     frame_mask = logits_to_frame_mask(logits[0])
     middle = time.perf_counter()
     cell_mask = frame_mask_to_cells(frame_mask, prepared)
+    if region is not None:
+        cell_mask &= _cells_inside(region, prepared)
+        frame_mask = prepared.framing.to_frame(cell_mask, fill_value=False)
     labels = mask_to_labels(cell_mask, prepared.depth_map)
+    if region is not None:
+        labels[~region.interior_mask(cloud.points)] = BACKGROUND
     end = time.perf_counter()
     timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
     num_missing = int((~cloud.is_valid).sum())
     num_outside = int((prepared.depth_map.point_cell < 0).sum()) - num_missing
     return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
-                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings)
+                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=region)
+
+
+def _cells_inside(region, prepared: Preprocessed) -> np.ndarray:
+    """(rows, cols) bool: the cell centre at its filled height lies inside the region's interior."""
+    xs, ys = prepared.depth_map.grid.cell_centres()
+    columns, rows = np.meshgrid(xs, ys)
+    centres = np.stack([columns, rows, prepared.filled], axis=-1)
+    return region.interior_mask(centres)
 
 
 def split_cloud(points: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

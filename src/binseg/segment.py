@@ -63,16 +63,20 @@ class Segmenter:
     Build it with Segmenter.load(model=None | path, backend="torch" | "onnx").
     """
 
-    def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str):
+    def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
+                 cell=None, localize: bool = False):
         self._predict_logits = predict_logits
         self.preprocess_config = preprocess_config
         self.info = info
         self.backend = backend
+        self.cell = _as_cell(cell)
+        self.localize = bool(localize)
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",
              num_threads: int | None = None, pixel_size_rule: str | None = None,
-             roi: tuple[float, float, float, float] | None = None) -> "Segmenter":
+             roi: tuple[float, float, float, float] | None = None, cell=None,
+             localize: bool = False) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
@@ -80,6 +84,11 @@ class Segmenter:
         pixel_size_rule : override the model's rule ("auto" lets a larger bin use a coarser pixel size).
         roi : (x_min, x_max, y_min, y_max) metres: project only this box (e.g. the bin) instead of the
             cloud's robust extent; points outside get background.
+        cell : the bin interior measured once from empty-bin scans (`binseg cell`): a Cell or the path of its
+            cell.json. The grid covers its roi, and every point outside the interior (walls, rim, table) is
+            background.
+        localize : detect the bin in every scan (binseg.localization.detect_bin) and use it as the cell;
+            a scan in which no bin is found is segmented whole. Ignored when a cell or roi is given.
         """
         _check_options(backend, num_threads)
         path = Path(model) if model is not None else DEFAULT_MODEL
@@ -103,13 +112,15 @@ class Segmenter:
             from binseg.network.checkpoint import load_checkpoint
 
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
-                                   pixel_size_rule=pixel_size_rule, roi=roi)
-        return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend)
+                                   pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize)
+        return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend, cell=cell,
+                   localize=localize)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "torch", num_threads: int | None = None,
                     pixel_size_rule: str | None = None,
-                    roi: tuple[float, float, float, float] | None = None) -> "Segmenter":
+                    roi: tuple[float, float, float, float] | None = None, cell=None,
+                    localize: bool = False) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         path = loaded.path
@@ -132,23 +143,35 @@ class Segmenter:
             def predict(batch):
                 with _torch_threads(num_threads):
                     return predict_logits(network, batch)
-        return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend)
+        return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend,
+                   cell=cell, localize=localize)
 
-    def segment(self, points) -> Segmentation:
+    def segment(self, points, *, region=None) -> Segmentation:
         """Segment one cloud.
 
         points : (N, 3) or organized (H, W, 3) float array — metres, z up (bin floor low); NaN rows are
             missing points. Or a PointCloud.
+        region : a bin interior for this scan only (a Cell or BinDetection); default: the Segmenter's cell,
+            else a detection when the Segmenter localizes.
         Returns a Segmentation whose labels are shaped like the input's leading dimensions ((N,) or (H, W)).
         """
         start = time.perf_counter()
         cloud, leading_shape = _as_cloud(points)
+        timings = {}
+        if region is None:
+            region = self.cell
+        if region is None and self.localize and self.preprocess_config.roi is None:
+            from binseg.localization import detect_bin
+
+            detection = detect_bin(cloud.points)
+            region = detection if detection.is_bin else None
+            timings["localize"] = (time.perf_counter() - start) * 1e3
         try:
-            result = segment_cloud(cloud, self._predict_logits, self.preprocess_config)
+            result = segment_cloud(cloud, self._predict_logits, self.preprocess_config, region=region)
         except FrameFitError as error:
             raise FrameFitError(f"{error}. The model's frame is {self.preprocess_config.frame_size} pixels; "
                                 "crop the scan to the bin (--roi) or use a model trained with a larger frame") from None
-        timings = dict(result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
+        timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
         return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings)
 
     def __call__(self, points) -> np.ndarray:
@@ -171,6 +194,15 @@ def _override(config: PreprocessConfig, pixel_size_rule: str | None, roi) -> Pre
     if roi is not None:
         changes["roi"] = tuple(roi)
     return replace(config, **changes) if changes else config
+
+
+def _as_cell(cell):
+    """None, a Cell, or the path of a cell.json -> None or a Cell."""
+    if cell is None or hasattr(cell, "interior_mask"):
+        return cell
+    from binseg.localization.cell import read_cell
+
+    return read_cell(cell)
 
 
 def _as_cloud(points) -> tuple[PointCloud, tuple[int, ...]]:
@@ -220,7 +252,8 @@ def _run_segment(args) -> int:
     files = expand_inputs(args.inputs)
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads,
                                pixel_size_rule="auto" if args.pixel_size_auto else None,
-                               roi=tuple(args.roi) if args.roi is not None else None)
+                               roi=tuple(args.roi) if args.roi is not None else None,
+                               cell=args.cell, localize=args.localize)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
         report = segment_file(segmenter, files[0], args.out, args)
         _print_summary(files[0], args.out, report)
@@ -268,6 +301,11 @@ def register(subparsers) -> None:
     parser.add_argument("--pixel-size-auto", action="store_true",
                         help="let a bin larger than the model's frame use a coarser listed pixel size")
     add_roi_argument(parser)
+    parser.add_argument("--cell", type=Path, default=None,
+                        help="cell.json from `binseg cell`: the bin interior; points outside it are background")
+    parser.add_argument("--localize", action="store_true",
+                        help="detect the bin in each scan and label everything outside its interior background "
+                             "(ignored with --cell or --roi)")
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     add_input_arguments(parser)
     parser.set_defaults(handler=_run_segment)

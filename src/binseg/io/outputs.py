@@ -43,15 +43,28 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
         "framing": result.prepared.framing.to_json(),
         "empty_fraction": result.prepared.summary()["empty_fraction"],
         "timings_ms": timings_ms,
+        "bin": None if result.region is None else _region_json(result.region),
     }
+    overlay = for_display(overlay_labels(result.prepared.filled, result.cell_mask))
+    if result.region is not None:
+        from binseg.localization import draw_detection
+
+        overlay = draw_detection(overlay, grid, result.region)
     return {
         SEGMENT_FILES["workpiece"]: ply_bytes(workpiece),
         SEGMENT_FILES["background"]: ply_bytes(background),
         SEGMENT_FILES["labels"]: result.labels.astype(np.uint8),
         SEGMENT_FILES["mask"]: encode_png(mask_picture(result.cell_mask)),
-        SEGMENT_FILES["overlay"]: encode_png(for_display(overlay_labels(result.prepared.filled, result.cell_mask))),
+        SEGMENT_FILES["overlay"]: encode_png(overlay),
         SEGMENT_FILES["report"]: report,
     }
+
+
+def _region_json(region) -> dict:
+    """The bin interior the labels were limited to, and where it came from (a cell file or a detection)."""
+    record = region.to_json()
+    record["source"] = "cell" if hasattr(region, "sources") else "detection"
+    return record
 
 
 def write_outputs(out: Path, outputs: dict) -> None:
