@@ -33,6 +33,9 @@ class Bin:
     collision_mesh : (vertices, faces) of a static concave mesh (user bins) or None.
     ground_z : height of the ground plane around the bin, metres (below 0).
     outer_half_xy : (2,) half of the outer footprint, metres (for camera framing).
+    rim_polygon_xy, floor_polygon_xy : (K, 2) float64 or None, the inside outline of the opening at rim
+        height and of the floor at z = 0, counter-clockwise, metres, bin frame; None = the rectangle
+        +-inner_size / 2 (see truth.py).
     """
 
     name: str
@@ -45,10 +48,22 @@ class Bin:
     ground_z: float = -FLOOR_THICKNESS
     outer_half_xy: tuple = (0.0, 0.0)
     params: dict = field(default_factory=dict)
+    rim_polygon_xy: np.ndarray | None = None
+    floor_polygon_xy: np.ndarray | None = None
 
     @property
     def rim_z(self) -> float:
         return float(self.inner_size[2])
+
+    @property
+    def interior_half_xy(self) -> tuple[float, float]:
+        """Half extents of the interior at its widest (the rim of a drafted bin), metres: a part whose
+        centre lies outside has left the bin."""
+        half = np.asarray(self.inner_size[:2], dtype=np.float64) / 2
+        for polygon in (self.rim_polygon_xy, self.floor_polygon_xy):
+            if polygon is not None:
+                half = np.maximum(half, np.abs(np.asarray(polygon)).max(axis=0))
+        return float(half[0]), float(half[1])
 
 
 def _boxes_mesh(boxes, hulls=()):
@@ -229,6 +244,28 @@ def _rotation_to_z(direction: np.ndarray) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(np.pi / 2, axis)
 
 
+#: A mesh bin's inside outlines are measured by casting rays outward from the centre this far below the
+#: rim and above the floor (metres): at the rim or floor exactly, rays graze the rim top or floor faces.
+OUTLINE_BELOW_RIM = 0.003
+OUTLINE_ABOVE_FLOOR = 0.003
+OUTLINE_RAYS = 96
+
+
+def _star_outline(scene, z: float, outer_half) -> np.ndarray:
+    """(OUTLINE_RAYS, 2) counter-clockwise XY where horizontal rays from (0, 0, z) first meet the mesh
+    (an open side reaches the outer footprint): the inside outline of a star-shaped bin at height z."""
+    import open3d as o3d
+
+    angles = np.linspace(0, 2 * np.pi, OUTLINE_RAYS, endpoint=False)
+    directions = np.column_stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)])
+    rays = np.hstack([np.tile([0.0, 0.0, z], (len(angles), 1)), directions]).astype(np.float32)
+    reach = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    with np.errstate(divide="ignore"):
+        to_box = np.minimum(np.abs(outer_half[0] / directions[:, 0]), np.abs(outer_half[1] / directions[:, 1]))
+    reach = np.where(np.isfinite(reach), reach, to_box)
+    return directions[:, :2] * reach[:, None]
+
+
 def load_bin(path: str | Path, *, units: str = "m") -> Bin:
     """A user's bin mesh (STL/OBJ/PLY), open or closed, y-up or z-up.
 
@@ -274,6 +311,8 @@ def load_bin(path: str | Path, *, units: str = "m") -> Bin:
     outer = mesh.extents[:2] / 2
     reach = np.where(np.isfinite(reach), reach, np.repeat(outer, 2))
     inner = (float(2 * min(reach[0], reach[1])), float(2 * min(reach[2], reach[3])), float(depth))
+    rim_polygon = _star_outline(scene, depth - OUTLINE_BELOW_RIM, outer)
+    floor_polygon = _star_outline(scene, OUTLINE_ABOVE_FLOOR, outer)
     low, high = mesh.bounds
     t = COLLISION_THICKNESS
     boxes = [((0.0, 0.0, -t / 2), (outer[0] + t, outer[1] + t, t / 2))]
@@ -283,7 +322,8 @@ def load_bin(path: str | Path, *, units: str = "m") -> Bin:
                faces=np.asarray(mesh.faces, np.int64), collision_boxes=tuple(boxes),
                collision_mesh=(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)),
                ground_z=float(low[2]), outer_half_xy=(float(outer[0]), float(outer[1])),
-               params={"file": str(path), "units": units, "inner_size": list(inner)})
+               params={"file": str(path), "units": units, "inner_size": list(inner)},
+               rim_polygon_xy=rim_polygon, floor_polygon_xy=floor_polygon)
 
 
 def resolve_bin(spec: str | Path | Bin, *, units: str = "m") -> Bin:

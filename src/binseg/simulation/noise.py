@@ -79,7 +79,30 @@ PHOXI = NoiseModel(
     depth_range=(0.5, 3.5),
 )
 
-NOISE_MODELS = {"ideal": NoiseModel(), "phoxi": PHOXI, "structured-light": replace(PHOXI, name="structured-light")}
+#: Parameter sets of the sensors scene randomization draws from (sensor.SENSORS). The structured-light
+#: sets scale the PhoXi model (tuned on real scans) by each sensor's baseline and published precision;
+#: the stereo sets (Ensenso-like, RealSense-like active stereo) have a second camera where the projector
+#: is (its occlusion is the shadow), noise an order of magnitude higher, larger dark blotches where the
+#: matcher fails, and more flying pixels at edges (the matching window straddles them). Not tuned on
+#: real scans of those sensors: they widen the training distribution, they do not replicate a sensor.
+SENSOR_NOISE = {
+    "phoxi-s": replace(PHOXI, name="phoxi-s", baseline=(-0.1, 0.0, 0.0), sigma_at_1m=0.00025, depth_range=(0.38, 0.53)),
+    "phoxi-m": replace(PHOXI, name="phoxi-m", depth_range=(0.45, 1.12)),
+    "phoxi-l": replace(PHOXI, name="phoxi-l", baseline=(-0.55, 0.0, 0.0), sigma_at_1m=0.00015, depth_range=(0.87, 2.16)),
+    "zivid": replace(PHOXI, name="zivid", baseline=(-0.14, 0.0, 0.0), sigma_at_1m=0.00015, specular_deg=5.0,
+                     specular_dropout=0.3, dark_spot_fraction=0.003, depth_range=(0.3, 1.7)),
+    "ensenso": NoiseModel(name="ensenso", baseline=(0.1, 0.0, 0.0), sigma_at_1m=0.0006, grazing_start_deg=55.0,
+                          grazing_end_deg=80.0, specular_deg=4.0, specular_dropout=0.3, dark_spot_fraction=0.01,
+                          dark_spot_size_px=15.0, speckle_dropout=0.005, flying_pixel_prob=0.5, edge_jump=0.01,
+                          quantization=0.0002, depth_range=(0.3, 3.0)),
+    "realsense": NoiseModel(name="realsense", baseline=(0.055, 0.0, 0.0), sigma_at_1m=0.002, grazing_start_deg=50.0,
+                            grazing_end_deg=75.0, specular_deg=5.0, specular_dropout=0.4, dark_spot_fraction=0.03,
+                            dark_spot_size_px=20.0, speckle_dropout=0.01, flying_pixel_prob=0.7, edge_jump=0.02,
+                            quantization=0.001, depth_range=(0.3, 3.0)),
+}
+
+NOISE_MODELS = {"ideal": NoiseModel(), "phoxi": PHOXI, "structured-light": replace(PHOXI, name="structured-light"),
+                **SENSOR_NOISE}
 
 
 def resolve_noise(spec: str | NoiseModel) -> NoiseModel:

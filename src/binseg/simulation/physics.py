@@ -179,7 +179,7 @@ class DropPhysics:
 
     def _remove_escaped(self) -> None:
         """Drop parts that bounced out of the bin or fell through: the bin interior is the only place allowed."""
-        half_x, half_y = self.bin.inner_size[0] / 2, self.bin.inner_size[1] / 2
+        half_x, half_y = self.bin.interior_half_xy
         keep_bodies, keep_parts = [], []
         for body, part, pose in zip(self.bodies, self.parts, self.poses()):
             x, y, z = pose[:3, 3]

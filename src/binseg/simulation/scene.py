@@ -98,22 +98,34 @@ def _transform(vertices: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 def render_scan(bin: Bin, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera, noise: NoiseModel,
                 rng: np.random.Generator) -> dict:
-    """Ray cast the scene and apply the noise model.
+    """Ray cast a bin standing on the ground (the unrandomized scene) and apply the noise model.
 
     Returns a dict of arrays: points (H, W, 3) float32, labels, semantic (uint8), instances (uint16),
     ideal_depth and depth (H, W) float32 metres along the optical axis (NaN = none).
     """
+    from binseg.simulation.surroundings import SceneMesh
+
+    statics = [SceneMesh(bin.vertices, bin.faces, SEMANTIC_BIN, "bin"), SceneMesh(*_ground_mesh(bin), SEMANTIC_FLOOR)]
+    return render_meshes(statics, parts, poses, camera, noise, rng)
+
+
+def render_meshes(statics: list, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera, noise: NoiseModel,
+                  rng: np.random.Generator) -> dict:
+    """Ray cast static meshes (surroundings.SceneMesh, world frame) and parts (T_world_from_part poses),
+    then apply the noise model. Labels: WORKPIECE where the first surface hit is a part, else BACKGROUND,
+    IGNORE where the sensor returns nothing. Returns the arrays described in render_scan."""
     scene = RayScene()
-    scene.add(bin.vertices, bin.faces)                    # mesh 0: the bin
-    scene.add(*_ground_mesh(bin))                        # mesh 1: the ground
-    for part, pose in zip(parts, poses):                 # mesh 2 + k: part k + 1
+    for mesh in statics:                                  # meshes 0 .. S-1: the static scene
+        scene.add(mesh.vertices, mesh.faces)
+    for part, pose in zip(parts, poses):                 # mesh S + k - 1: part k
         scene.add(_transform(part.vertices, pose), part.faces)
     origin, directions = camera_rays(camera)
     hits = scene.cast(origin, directions)
-    semantic_of_mesh = np.array([SEMANTIC_BIN, SEMANTIC_FLOOR] + [SEMANTIC_WORKPIECE] * len(parts), dtype=np.uint8)
+    num_static = len(statics)
+    semantic_of_mesh = np.array([mesh.semantic for mesh in statics] + [SEMANTIC_WORKPIECE] * len(parts), dtype=np.uint8)
     hit = hits.geometry >= 0
     semantic = np.where(hit, semantic_of_mesh[np.maximum(hits.geometry, 0)], SEMANTIC_NONE).astype(np.uint8)
-    instances = np.where(hits.geometry >= 2, hits.geometry - 1, 0).astype(np.uint16)
+    instances = np.where(hits.geometry >= num_static, hits.geometry - num_static + 1, 0).astype(np.uint16)
     ideal = np.where(hit, hits.t, np.nan).astype(np.float32)
     normals = hits.normal.astype(np.float64)
     # Open3D's normals follow the triangle winding; face them toward the camera.
@@ -134,20 +146,31 @@ def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator) -> list[Wo
     return [workpiece] * num_parts
 
 
-def simulate_scene(*, bin: str | Path | Bin = "euro_quarter", workpiece: str | Path | Workpiece = "plate_holes",
-                   num_parts: int | None = None, noise: str | NoiseModel = "phoxi", seed: int = 0,
+def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path | Workpiece = "plate_holes",
+                   num_parts: int | None = None, noise: str | NoiseModel | None = None, seed: int = 0,
                    resolution: int = RESOLUTION, scans_per_scene: int = SCANS_PER_SCENE,
-                   camera_height: float = CAMERA_HEIGHT, units: str = "mm", bin_units: str = "m") -> list[Scan]:
+                   camera_height: float = CAMERA_HEIGHT, units: str = "mm", bin_units: str | None = None,
+                   randomize: bool = False, factors: dict | None = None, views_per_fill: int = 1,
+                   crop_to_bin: bool = False) -> list[Scan]:
     """Drop parts into a bin and scan it at increasing fill levels of one drop sequence.
 
     bin, workpiece : built-in names (list_bins(), list_workpieces()), mesh file paths, or models;
-        workpiece "random" draws a different random shape for every part.
+        workpiece "random" draws a different random shape for every part. bin None: "euro_quarter", or with
+        randomize a procedural bin (a folder of mesh files: one drawn per scene).
     num_parts : parts in the full bin (0 = empty bin scans); None draws it between 20 % and 100 % of
         full_bin_count().
-    noise : "ideal", "phoxi", ... or a NoiseModel.
-    seed : everything random (part count, drop spots and orientations, noise) follows from it.
-    resolution : camera image side, pixels. units, bin_units : units of CAD files.
-    Returns scans_per_scene Scans (points (resolution, resolution, 3) float32, world frame, metres).
+    noise : "ideal", "phoxi", ... or a NoiseModel; None: "phoxi", or with randomize the sensor's own model.
+    seed : everything random (part count, drop spots and orientations, noise, the scene's factors) follows
+        from it.
+    resolution : camera image side, pixels. units, bin_units : units of CAD files (bin_units None: "m",
+        with randomize "auto", guessed from the size).
+    randomize : draw the cell (bin shape, support, neighbours, clutter, robot, sensor, camera pose per scan)
+        from the seed (randomize.py); factors fixes any of them ({name: value}, randomize.FACTORS).
+    views_per_fill : scans of each fill level from different cameras (randomize: new camera draws; the
+        physics is shared, so extra views cost only rendering). scans_per_scene counts all scans.
+    crop_to_bin : record roi_xy (the bin's outer footprint plus a margin), so that read_scan crops to it.
+    Returns scans_per_scene Scans (points (resolution, resolution, 3) float32, world frame, metres), each
+    with "factors" and "bin_truth" in its meta.
 
     Examples
     --------
@@ -162,42 +185,126 @@ def simulate_scene(*, bin: str | Path | Bin = "euro_quarter", workpiece: str | P
         raise InputError(f"resolution must be an integer number of pixels in 8..4096, got {resolution!r}")
     if isinstance(scans_per_scene, bool) or int(scans_per_scene) != scans_per_scene or scans_per_scene < 1:
         raise InputError(f"scans per scene must be a positive integer, got {scans_per_scene!r}")
+    if isinstance(views_per_fill, bool) or int(views_per_fill) != views_per_fill or views_per_fill < 1:
+        raise InputError(f"views per fill level must be a positive integer, got {views_per_fill!r}")
     if num_parts is not None and (int(num_parts) != num_parts or not 0 <= num_parts <= 1000):
         raise InputError(f"number of parts must be an integer in 0..1000, got {num_parts!r}")
-    bin_model = resolve_bin(bin, units=bin_units)
+    if factors and not randomize:
+        raise InputError("scene factors need randomize=True (--randomize)")
     part_model = resolve_workpiece(workpiece, units=units)
-    noise_model = resolve_noise(noise)
+    rng = np.random.default_rng(seed)
+    if randomize:
+        from binseg.simulation.randomize import plan_scene
+
+        plan = plan_scene(seed=seed, fixed=factors, bin=bin, bin_units=bin_units or "auto")
+        noise_model = resolve_noise(noise if noise is not None else plan.sensor.name)
+    else:
+        plan = _fixed_plan(resolve_bin("euro_quarter" if bin is None else bin, units=bin_units or "m"))
+        noise_model = resolve_noise("phoxi" if noise is None else noise)
+    bin_model = plan.bin
     if isinstance(part_model, Workpiece):
         check_part_fits(bin_model, part_model)
-    rng = np.random.default_rng(seed)
-    full = full_bin_count(bin_model, part_model if isinstance(part_model, Workpiece) else None)
+    full = _flat_count(bin_model, part_model) if plan.is_flat else \
+        full_bin_count(bin_model, part_model if isinstance(part_model, Workpiece) else None)
     if num_parts is None:
         num_parts = int(rng.integers(max(1, full // 5), full + 1))
     parts = _scene_parts(part_model, int(num_parts), rng)
-    camera = camera_for_bin(bin_model, resolution=int(resolution), height=camera_height)
-    counts = fill_counts(int(num_parts), int(scans_per_scene), rng)
+    fixed_camera = None if randomize else camera_for_bin(bin_model, resolution=int(resolution), height=camera_height)
+    counts = fill_counts(int(num_parts), math.ceil(int(scans_per_scene) / int(views_per_fill)), rng)
+    counts = [int(count) for count in counts for _ in range(int(views_per_fill))][:int(scans_per_scene)]
     scans = []
     with DropPhysics(bin_model) as physics:
         dropped = 0
         for index, count in enumerate(counts):
-            physics.drop(parts[dropped:count], rng)
-            dropped = count
-            poses = physics.poses()
-            arrays = render_scan(bin_model, physics.parts, poses, camera, noise_model, rng)
+            if count > dropped:
+                physics.drop(parts[dropped:count], rng)
+                dropped = count
+            poses = [plan.T_world_from_bin @ pose for pose in physics.poses()]
+            if randomize:
+                from binseg.simulation.randomize import draw_view
+
+                camera, view = draw_view(plan, seed=seed, scan_index=index, resolution=int(resolution), fixed=factors)
+            else:
+                camera, view = fixed_camera, _fixed_view(fixed_camera, plan)
+            arrays = render_meshes(list(plan.static_meshes), physics.parts, poses, camera, noise_model, rng)
             meta = _scan_meta(bin_model, part_model, physics.parts, poses, camera, noise_model, seed=seed,
                               index=index, dropped=count, full=full, num_parts=int(num_parts))
+            meta.update(_plan_meta(plan, view, randomize=randomize, crop_to_bin=crop_to_bin))
             scans.append(Scan(points=arrays["points"], labels=arrays["labels"], semantic=arrays["semantic"],
                               instances=arrays["instances"], meta=meta, name=f"scene{seed}_{index}"))
     return scans
 
 
+def _flat_count(area: Bin, part) -> int:
+    """Parts on a work surface: about half of one layer over the drop area."""
+    if not isinstance(part, Workpiece):
+        return 20
+    extents = np.sort(part.extents)[::-1]
+    by_area = 0.5 * area.inner_size[0] * area.inner_size[1] / max(float(extents[0] * extents[1]), 1e-9)
+    return int(np.clip(by_area, MIN_FULL_PARTS, MAX_PARTS))
+
+
+def _fixed_plan(bin_model: Bin):
+    """The unrandomized cell as a ScenePlan: the bin at the origin standing on the ground, nothing else."""
+    from binseg.simulation.randomize import ScenePlan
+    from binseg.simulation.surroundings import SceneMesh
+    from binseg.simulation.truth import bin_truth
+
+    statics = (SceneMesh(bin_model.vertices, bin_model.faces, SEMANTIC_BIN, "bin"),
+               SceneMesh(*_ground_mesh(bin_model), SEMANTIC_FLOOR, "ground"))
+    factors = {"scene_kind": "bin", "bin_style": "builtin" if "file" not in bin_model.params else "mesh",
+               "bin_length": float(bin_model.inner_size[0]), "bin_width": float(bin_model.inner_size[1]),
+               "bin_depth": float(bin_model.inner_size[2]), "support": "floor", "support_height": 0.0,
+               "num_neighbours": 0, "num_clutter": 0, "robot": False, "sensor": None}
+    return ScenePlan(factors=factors, bin=bin_model, T_world_from_bin=np.eye(4), static_meshes=statics,
+                     truth=bin_truth(bin_model, np.eye(4), support_z=bin_model.ground_z), sensor=None,
+                     standoff_range=(0.0, 0.0), surroundings={})
+
+
+def _fixed_view(camera: Camera, plan) -> dict:
+    distance = float(camera.T_world_from_cam[2, 3] - plan.truth["rim_z"])
+    return {"standoff": round(distance, 6), "tilt_deg": 0.0, "azimuth_deg": 0.0, "roll_deg": 0.0,
+            "aim_offset_x": 0.0, "aim_offset_y": 0.0, "bin_rim_in_view": True}
+
+
+def _plan_meta(plan, view: dict, *, randomize: bool, crop_to_bin: bool) -> dict:
+    from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
+
+    meta = {"randomized": bool(randomize), "factors": {**plan.factors, **view}, "bin_truth": plan.truth,
+            "T_world_from_bin": plan.T_world_from_bin.round(9).tolist(),
+            "bin_roi_xy": world_roi_xy(plan),
+            "semantic_classes": {"0": "none", "1": "floor", "2": "bin", "3": "workpiece",
+                                 str(SEMANTIC_NEIGHBOUR): "neighbour bin", str(SEMANTIC_CLUTTER): "clutter",
+                                 str(SEMANTIC_ROBOT): "robot"}}
+    if plan.sensor is not None:
+        meta["sensor"] = plan.sensor.to_json()
+    if plan.surroundings:
+        meta["surroundings"] = plan.surroundings
+    if crop_to_bin:
+        # The bin's outer footprint plus a margin: training and evaluation can look only at the bin, as a
+        # cell that crops its scans to the bin does.
+        meta["roi_xy"] = meta["bin_roi_xy"]
+    return meta
+
+
+def world_roi_xy(plan, margin: float = ROI_MARGIN) -> list[float]:
+    """[x_min, x_max, y_min, y_max] world XY box around the bin's outer footprint (or the work area) plus
+    margin, metres."""
+    half_x, half_y = plan.bin.outer_half_xy
+    corners = np.array([[half_x, half_y, 0], [-half_x, half_y, 0], [-half_x, -half_y, 0], [half_x, -half_y, 0]])
+    world = corners @ plan.T_world_from_bin[:3, :3].T + plan.T_world_from_bin[:3, 3]
+    low, high = world[:, :2].min(axis=0) - margin, world[:, :2].max(axis=0) + margin
+    return [round(float(low[0]), 6), round(float(high[0]), 6), round(float(low[1]), 6), round(float(high[1]), 6)]
+
+
 def simulate_empty_scan(*, bin: str | Path | Bin = "euro_quarter", noise: str | NoiseModel = "phoxi", seed: int = 0,
                         resolution: int = RESOLUTION, camera_height: float = CAMERA_HEIGHT,
-                        bin_units: str = "m") -> Scan:
+                        bin_units: str = "m", crop_to_bin: bool = False) -> Scan:
     """A scan of the empty bin with the same camera and noise model as simulate_scene's scans of it
     (for auto-labelling by difference). The noise differs with the seed; the geometry does not."""
     return simulate_scene(bin=bin, workpiece="washer", num_parts=0, noise=noise, seed=seed, resolution=resolution,
-                          scans_per_scene=1, camera_height=camera_height, bin_units=bin_units)[0]
+                          scans_per_scene=1, camera_height=camera_height, bin_units=bin_units,
+                          crop_to_bin=crop_to_bin)[0]
 
 
 def _scan_meta(bin: Bin, workpiece, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera,
@@ -222,9 +329,5 @@ def _scan_meta(bin: Bin, workpiece, parts: list[Workpiece], poses: list[np.ndarr
         "noise": noise.to_json(),
         "seed": int(seed),
         "scan_in_scene": index,
-        "semantic_classes": {"0": "none", "1": "floor", "2": "bin", "3": "workpiece"},
-        # The bin's outer footprint plus a margin: training and evaluation look only at the bin, as a
-        # real cell crops its scans to the bin, instead of spending frame pixels on the floor around it.
-        "roi_xy": bin_roi_xy(bin),
         "binseg_version": _version(),
     }

@@ -8,6 +8,7 @@ We build the rays ourselves from fx, fy, cx, cy, so there is no 180-degree image
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -128,3 +129,74 @@ class RayScene:
         length = np.linalg.norm(vectors, axis=-1)
         # t is in units of the segment length: occluded if the first hit is short of the target.
         return hits.t < 1.0 - tolerance / np.maximum(length, 1e-9)
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """An industrial 3D sensor's geometry (approximate public figures; the noise is noise.SENSOR_NOISE[name]).
+
+    native_size : (width, height) pixels of the real sensor (recorded; the simulated image is a square
+        window of the view, see sensor_intrinsics).
+    fov_deg : (horizontal, vertical) field of view, degrees. working_range : (near, far), metres.
+    """
+
+    name: str
+    description: str
+    native_size: tuple[int, int]
+    fov_deg: tuple[float, float]
+    working_range: tuple[float, float]
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "description": self.description, "native_size": list(self.native_size),
+                "fov_deg": list(self.fov_deg), "working_range": list(self.working_range)}
+
+
+SENSORS = {spec.name: spec for spec in (
+    SensorSpec("phoxi-s", "PhoXi S-like structured light", (2064, 1544), (44.3, 33.3), (0.38, 0.53)),
+    SensorSpec("phoxi-m", "PhoXi M-like structured light", (2064, 1544), (63.2, 48.8), (0.45, 1.12)),
+    SensorSpec("phoxi-l", "PhoXi L-like structured light", (2064, 1544), (55.3, 42.9), (0.87, 2.16)),
+    SensorSpec("zivid", "Zivid 2-like colour structured light", (1944, 1200), (56.0, 46.0), (0.3, 1.7)),
+    SensorSpec("ensenso", "Ensenso N35-like projected-texture stereo", (1280, 1024), (58.0, 47.0), (0.3, 3.0)),
+    SensorSpec("realsense", "RealSense D415-like active stereo", (1280, 720), (65.0, 40.0), (0.3, 3.0)),
+)}
+
+
+def sensor_intrinsics(sensor: SensorSpec, resolution: int, *, principal_offset=(0.0, 0.0)) -> Intrinsics:
+    """A square resolution x resolution image covering the sensor's vertical field of view: the central
+    square of its view, resampled (square pixels). principal_offset : (dx, dy) pixels off the image centre."""
+    focal = (resolution / 2) / math.tan(math.radians(sensor.fov_deg[1]) / 2)
+    centre = (resolution - 1) / 2
+    return Intrinsics(fx=float(focal), fy=float(focal), cx=float(centre + principal_offset[0]),
+                      cy=float(centre + principal_offset[1]), width=int(resolution), height=int(resolution))
+
+
+def aimed_camera(*, intrinsics: Intrinsics, target: np.ndarray, standoff: float, tilt_deg: float,
+                 azimuth_deg: float, roll_deg: float) -> Camera:
+    """A camera `standoff` metres from the world point `target` along its optical axis, the axis tilted
+    tilt_deg from straight down toward the azimuth (the camera stands on the opposite side), and rotated
+    roll_deg about the axis. At tilt 0 and roll 0 it is oriented like look_down_camera."""
+    tilt, azimuth, roll = (math.radians(v) for v in (tilt_deg, azimuth_deg, roll_deg))
+    forward = np.array([math.sin(tilt) * math.cos(azimuth), math.sin(tilt) * math.sin(azimuth), -math.cos(tilt)])
+    # Reference image x: world x turned with the tilt (continuous at tilt 0), then the roll about the axis.
+    right = np.cross(forward, [0.0, 1.0, 0.0])
+    if np.linalg.norm(right) < 1e-9:
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    right = -right if right[0] < 0 else right
+    down = np.cross(forward, right)
+    x_axis = math.cos(roll) * right + math.sin(roll) * down
+    y_axis = np.cross(forward, x_axis)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x_axis, y_axis, forward])
+    pose[:3, 3] = np.asarray(target, dtype=np.float64) - standoff * forward
+    return Camera(intrinsics=intrinsics, T_world_from_cam=pose)
+
+
+def project_points(camera: Camera, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) -> (N, 2) pixel (u, v) and (N,) depth along the optical axis, metres."""
+    local = (np.asarray(points, dtype=np.float64) - camera.position) @ camera.T_world_from_cam[:3, :3]
+    k = camera.intrinsics
+    depth = local[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = np.column_stack([k.fx * local[:, 0] / depth + k.cx, k.fy * local[:, 1] / depth + k.cy])
+    return pixels, depth
