@@ -21,7 +21,7 @@ def scan():
     from binseg.simulation import simulate_scene
 
     scans = simulate_scene(bin="euro_quarter", workpiece="plate_holes", num_parts=25, noise="phoxi", seed=2024,
-                           scans_per_scene=1, resolution=384)
+                           scans_per_scene=1, resolution=384, crop_to_bin=True)
     return crop_to_roi(scans[-1])
 
 

@@ -23,7 +23,7 @@ def _fresh_scan(seed: int):
     # 30-70 parts: a realistic fill that settles in seconds (a full bin of small parts takes a minute).
     num_parts = int(rng.integers(30, 71))
     scans = simulate_scene(bin=bin_name, workpiece=workpiece, num_parts=num_parts, noise="phoxi", seed=seed,
-                           scans_per_scene=1)
+                           scans_per_scene=1, crop_to_bin=True)
     # A cell crops its scans to the bin; so does the simulator's region of interest (the floor around the
     # bin becomes missing points, labelled background).
     return crop_to_roi(scans[-1]), bin_name, workpiece

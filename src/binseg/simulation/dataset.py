@@ -76,7 +76,8 @@ def _check_output_folder(out: Path, settings: dict) -> None:
             raise InputError(f"output folder {out} holds a simulated dataset made with other settings ({detail}); "
                              "choose a new --out, or rerun with the same settings to resume")
         return
-    foreign = [p.name for p in out.iterdir() if p.name not in ("scans", "splits") and not p.name.startswith(".")]
+    ours = (layout.scans_root(out).name, layout.split_path(out, "train").parent.name)
+    foreign = [p.name for p in out.iterdir() if p.name not in ours and not p.name.startswith(".")]
     if foreign:
         raise InputError(f"output folder {out} holds other files ({', '.join(sorted(foreign)[:5])}) and no "
                          "dataset.json; choose an empty or new --out")
@@ -90,8 +91,8 @@ def _write_pictures(folder: Path, scan) -> None:
     pose = np.asarray(camera["T_world_from_cam"])
     local = (scan.points.reshape(-1, 3).astype(np.float64) - pose[:3, 3]) @ pose[:3, :3]
     depth_mm = np.nan_to_num(np.round(local[:, 2] * 1000), nan=0).clip(0, 65535).astype(np.uint16)
-    write_png(folder / "depth.png", depth_mm.reshape(scan.points.shape[:2]))
-    write_png(folder / "labels.png", scan.labels)
+    write_png(layout.depth_png_path(folder), depth_mm.reshape(scan.points.shape[:2]))
+    write_png(layout.labels_png_path(folder), scan.labels)
 
 
 def _run_job(job: _Job) -> int:
@@ -113,17 +114,21 @@ def _run_job(job: _Job) -> int:
     return written
 
 
-def simulate_dataset(out: str | Path, *, num_scans: int, bin: str = "euro_quarter", workpiece: str = "plate_holes",
-                     noise: str = "phoxi", seed: int = 0, resolution: int = RESOLUTION,
+def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None, workpiece: str = "plate_holes",
+                     noise: str | None = None, seed: int = 0, resolution: int = RESOLUTION,
                      scans_per_scene: int = SCANS_PER_SCENE, num_parts: int | None = None, units: str = "mm",
-                     bin_units: str = "m", camera_height: float = CAMERA_HEIGHT, workers: int = 1,
-                     shard: str | tuple | None = None, pictures: bool = True, progress: bool = True) -> Path:
+                     bin_units: str | None = None, camera_height: float = CAMERA_HEIGHT, workers: int = 1,
+                     shard: str | tuple | None = None, pictures: bool = True, progress: bool = True,
+                     randomize: bool = False, factors: dict | None = None, views_per_fill: int = 1,
+                     crop_to_bin: bool = False) -> Path:
     """Simulate num_scans scans into the dataset folder `out` and return it.
 
     Scans already complete in `out` are skipped (resume); a scan folder without scan.json is redone.
-    bin, workpiece : names or mesh files (see simulate_scene); noise : "ideal", "phoxi", ...
+    bin, workpiece : names or mesh files (see simulate_scene; with randomize, bin may be a folder of
+    meshes or None for procedural bins); noise : "ideal", "phoxi", ... (None: phoxi, or each sensor's own).
     workers : local processes. shard : "I/N" to write only this machine's part of the dataset.
     pictures : also write depth.png and labels.png per scan.
+    randomize, factors, views_per_fill, crop_to_bin : see simulate_scene.
     """
     from binseg.simulation.bins import resolve_bin
     from binseg.simulation.noise import resolve_noise
@@ -137,24 +142,49 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str = "euro_quarte
         raise InputError(f"workers must be a positive integer, got {workers!r}")
     shard = parse_shard(shard)
     # Resolve every name and file here, once, so bad input fails before any work or any file is written.
-    bin_model = resolve_bin(bin, units=bin_units)
     part_model = resolve_workpiece(workpiece, units=units)
-    noise_model = resolve_noise(noise)
-    if isinstance(part_model, Workpiece):
-        check_part_fits(bin_model, part_model)
-    settings = {"bin": str(bin), "workpiece": str(workpiece), "noise": noise_model.to_json(), "seed": int(seed),
-                "resolution": int(resolution), "scans_per_scene": int(scans_per_scene),
+    if randomize:
+        from binseg.simulation.randomize import check_factors
+
+        factors = check_factors(factors)
+        if bin is not None and not Path(str(bin)).is_dir():
+            from binseg.simulation.randomize import MESH_SUFFIXES, load_mesh_bin
+
+            if Path(str(bin)).suffix.lower() in MESH_SUFFIXES:
+                load_mesh_bin(Path(str(bin)), bin_units or "auto")
+            else:
+                resolve_bin(str(bin))
+        noise_record = None if noise is None else resolve_noise(noise).to_json()
+    else:
+        if factors:
+            raise InputError("scene factors need --randomize")
+        bin_model = resolve_bin("euro_quarter" if bin is None else bin, units=bin_units or "m")
+        noise_record = resolve_noise("phoxi" if noise is None else noise).to_json()
+        if isinstance(part_model, Workpiece):
+            check_part_fits(bin_model, part_model)
+    if isinstance(views_per_fill, bool) or int(views_per_fill) != views_per_fill or views_per_fill < 1:
+        raise InputError(f"views per fill level must be a positive integer, got {views_per_fill!r}")
+    settings = {"bin": None if bin is None else str(bin), "workpiece": str(workpiece), "noise": noise_record,
+                "seed": int(seed), "resolution": int(resolution), "scans_per_scene": int(scans_per_scene),
                 "num_parts": None if num_parts is None else int(num_parts), "units": units, "bin_units": bin_units,
-                "camera_height": float(camera_height)}
+                "camera_height": float(camera_height), "randomize": bool(randomize), "factors": dict(factors or {}),
+                "views_per_fill": int(views_per_fill), "crop_to_bin": bool(crop_to_bin)}
     _check_output_folder(out, settings)
     from binseg import __version__
 
+    from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
+
+    semantic = {**{str(k): v for k, v in layout.SEMANTIC_CLASSES.items()}, str(SEMANTIC_NEIGHBOUR): "neighbour bin",
+                str(SEMANTIC_CLUTTER): "clutter", str(SEMANTIC_ROBOT): "robot"}
     layout.write_dataset_info(out, {"name": out.name, "source": "sim", "kind": DATASET_KIND,
                                     "simulation": settings, "binseg_version": __version__,
+                                    "semantic_classes": semantic,
                                     "scan_ids": "scene s holds scans s*scans_per_scene ... (s+1)*scans_per_scene-1"})
     options = {"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed), "resolution": int(resolution),
                "scans_per_scene": int(scans_per_scene), "num_parts": num_parts, "units": units,
-               "bin_units": bin_units, "camera_height": float(camera_height), "pictures": pictures}
+               "bin_units": bin_units, "camera_height": float(camera_height), "pictures": pictures,
+               "randomize": bool(randomize), "factors": dict(factors or {}), "views_per_fill": int(views_per_fill),
+               "crop_to_bin": bool(crop_to_bin)}
     jobs = []
     for scene in range(math.ceil(num_scans / scans_per_scene)):
         if shard is not None and scene % shard[1] != shard[0]:

@@ -1,5 +1,6 @@
 """Contact sheet of a dataset for people: per scan, height (turbo, holes black) beside the labels
-(workpiece red over grey height), tiles in a grid, one PNG written atomically."""
+(workpiece red over grey height) and a caption of the scene's factors, tiles in a grid, one PNG written
+atomically."""
 
 from __future__ import annotations
 
@@ -10,6 +11,44 @@ import numpy as np
 from binseg._checks import InputError
 
 TILE = 192
+CAPTION_LINE = 14
+
+
+def scan_caption(meta: dict) -> list[str]:
+    """Short lines naming a scan's scene factors (bin, support, surroundings, sensor and camera), for the
+    contact sheet; scans without factors (older or real ones) get their bin and noise model."""
+    factors = meta.get("factors")
+    title = f"{meta.get('scan_id', '')} {meta.get('num_parts', '?')} parts".strip()
+    if not factors:
+        return [title, f"bin {meta.get('bin', {}).get('name', '?')}, noise {meta.get('noise', {}).get('name', '?')}"]
+    if factors.get("scene_kind") == "flat_surface":
+        bin_text = "no bin (flat surface)"
+    else:
+        size = "x".join(f"{1000 * factors[k]:.0f}" for k in ("bin_length", "bin_width", "bin_depth")
+                        if factors.get(k) is not None)
+        bin_text = f"{factors.get('bin_style')} {size}"
+        extras = [f"draft {factors['draft_deg']:.0f}" if factors.get("draft_deg") else "",
+                  "ribs" if factors.get("num_ribs") else "", "feet" if factors.get("foot_height") else "",
+                  "lip" if factors.get("lip_height") else "", "sag" if factors.get("sag") else "",
+                  "notch" if factors.get("notch_depth") else ""]
+        bin_text += " " + " ".join(e for e in extras if e)
+    support = f"{factors.get('support')} {factors.get('support_height', 0):.2f} m"
+    around = f"{factors.get('num_neighbours', 0)} nb, {factors.get('num_clutter', 0)} clutter" + \
+        (", robot" if factors.get("robot") else "")
+    sensor = factors.get("sensor") or meta.get("noise", {}).get("name", "?")
+    camera = (f"{sensor} {factors.get('standoff', 0):.2f} m tilt {factors.get('tilt_deg', 0):.0f} "
+              f"roll {factors.get('roll_deg', 0):.0f}")
+    return [f"{title}; {bin_text.strip()}", f"{support}; {around}", camera]
+
+
+def _caption_image(lines: list[str], width: int) -> np.ndarray:
+    import cv2
+
+    image = np.full((CAPTION_LINE * len(lines) + 4, width, 3), 255, np.uint8)
+    for k, line in enumerate(lines):
+        cv2.putText(image, line, (2, CAPTION_LINE * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    return image
 
 
 def scan_tile(points: np.ndarray, labels: np.ndarray, *, tile: int = TILE) -> np.ndarray:
@@ -48,7 +87,8 @@ def write_contact_sheet(dataset: str | Path, out: str | Path, *, max_scans: int 
         scan = read_scan(folders[index])
         points = scan.points if scan.points.ndim == 3 else scan.points.reshape(1, -1, 3)
         labels = scan.labels if scan.labels is not None else np.full(points.shape[:2], IGNORE, np.uint8)
-        tiles.append(scan_tile(points, labels.reshape(points.shape[:2])))
+        tile = scan_tile(points, labels.reshape(points.shape[:2]))
+        tiles.append(np.concatenate([tile, _caption_image(scan_caption(scan.meta), tile.shape[1])]))
     height = max(t.shape[0] for t in tiles)
     width = max(t.shape[1] for t in tiles)
     rows = -(-len(tiles) // columns)

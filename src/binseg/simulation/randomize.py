@@ -211,7 +211,7 @@ def _mesh_files(folder: Path) -> list[Path]:
     return files
 
 
-def _load_mesh_bin(path: Path, units: str) -> Bin:
+def load_mesh_bin(path: Path, units: str) -> Bin:
     """A user's bin mesh; units "auto" takes the first of m, mm, cm, inch that gives a plausible size."""
     from binseg.simulation.bins import load_bin
 
@@ -245,10 +245,10 @@ def _resolve_bin_choice(pick: _Picker, rng: np.random.Generator, bin_spec, bin_u
         files = _mesh_files(path)
         chosen = files[int(file_draw * len(files))]
         pick("bin_style", "mesh")
-        return "mesh", _load_mesh_bin(chosen, bin_units), str(chosen)
+        return "mesh", load_mesh_bin(chosen, bin_units), str(chosen)
     if path.suffix.lower() in MESH_SUFFIXES or path.exists():
         pick("bin_style", "mesh")
-        return "mesh", _load_mesh_bin(path, bin_units), str(path)
+        return "mesh", load_mesh_bin(path, bin_units), str(path)
     pick("bin_style", "builtin")
     return "builtin", resolve_bin(str(bin_spec)), None
 
