@@ -47,7 +47,8 @@ class DropPhysics:
     the same bin, parts and rng give the same poses (one client per scene, no threads).
     """
 
-    def __init__(self, bin: Bin, *, time_step: float = TIME_STEP, solver_iterations: int = 10):
+    def __init__(self, bin: Bin, *, time_step: float = TIME_STEP, solver_iterations: int = 10,
+                 freeze_settled: bool = False):
         p = _import_pybullet()
         self._p = p
         self.bin = bin
@@ -62,6 +63,12 @@ class DropPhysics:
         self.parts: list[Workpiece] = []
         self._shapes: dict[int, int] = {}
         self.num_steps = 0
+        # Freezing: once a batch has settled, its parts become static before the next batch falls on them.
+        # Each step then costs what one batch costs instead of growing with the pile (measured: 13 ms a step
+        # at 58 parts). The pile no longer shifts under new parts, a small loss of realism; the poses stay
+        # what physics produced, so labels stay exact.
+        self.freeze_settled = freeze_settled
+        self._frozen: set[int] = set()
 
     def __enter__(self) -> "DropPhysics":
         return self
@@ -97,12 +104,12 @@ class DropPhysics:
                                  for v in part.convex_pieces]
         return self._shapes[key]
 
-    def _create_body(self, part: Workpiece, position: np.ndarray, quaternion: np.ndarray) -> int:
+    def _create_body(self, part: Workpiece, position: np.ndarray, quaternion: np.ndarray, mass: float | None = None) -> int:
         """A dynamic body: the first convex piece is the base, the others are links on fixed joints
         (pybullet's createCollisionShapeArray takes no vertex lists, so a compound of hulls needs links)."""
         p, c = self._p, self.client
         shapes = self._shapes_of(part)
-        share = part.mass / len(shapes)
+        share = (part.mass if mass is None else mass) / len(shapes)
         others = shapes[1:]
         return p.createMultiBody(
             share, shapes[0], basePosition=position.tolist(), baseOrientation=quaternion.tolist(),
@@ -145,6 +152,8 @@ class DropPhysics:
         p, c = self._p, self.client
         for start in range(0, len(parts), BATCH_SIZE):
             batch = parts[start:start + BATCH_SIZE]
+            if self.freeze_settled:
+                self._freeze()
             spots = self._spawn_spots(batch, rng)
             for part, spot in zip(batch, spots):
                 quaternion = rng.standard_normal(4)
@@ -157,6 +166,23 @@ class DropPhysics:
                 self.parts.append(part)
             self.settle()
         self._remove_escaped()
+
+    def _freeze(self) -> None:
+        """Replace every part dropped so far by a static copy at the same pose, so only the next batch is
+        simulated. A copy, not mass 0: Bullet keeps computing contacts between bodies whose mass was set to
+        0 afterwards, but skips static-static pairs of bodies created static."""
+        p, c = self._p, self.client
+        for index, body in enumerate(self.bodies):
+            if body in self._frozen:
+                continue
+            position, quaternion = p.getBasePositionAndOrientation(body, physicsClientId=c)
+            p.removeBody(body, physicsClientId=c)
+            frozen = self._create_body(self.parts[index], np.asarray(position), np.asarray(quaternion), mass=0.0)
+            for link in range(-1, p.getNumJoints(frozen, physicsClientId=c)):
+                p.changeDynamics(frozen, link, lateralFriction=0.5, restitution=0.05, collisionMargin=PART_MARGIN,
+                                 physicsClientId=c)
+            self.bodies[index] = frozen
+            self._frozen.add(frozen)
 
     def settle(self, max_steps: int = MAX_SETTLE_STEPS) -> bool:
         """Step until every part is slower than SETTLE_SPEED (True) or max_steps pass (False)."""
@@ -173,6 +199,8 @@ class DropPhysics:
         """Largest linear speed of any part, metres per second (angular speed times radius counts too)."""
         speed = 0.0
         for body, part in zip(self.bodies, self.parts):
+            if body in self._frozen:
+                continue
             linear, angular = self._p.getBaseVelocity(body, physicsClientId=self.client)
             speed = max(speed, float(np.linalg.norm(linear)), float(np.linalg.norm(angular)) * part.radius)
         return speed

@@ -213,7 +213,7 @@ def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path
     counts = fill_counts(int(num_parts), math.ceil(int(scans_per_scene) / int(views_per_fill)), rng)
     counts = [int(count) for count in counts for _ in range(int(views_per_fill))][:int(scans_per_scene)]
     scans = []
-    with DropPhysics(bin_model) as physics:
+    with DropPhysics(bin_model, freeze_settled=randomize) as physics:
         dropped = 0
         for index, count in enumerate(counts):
             if count > dropped:
