@@ -273,3 +273,73 @@ def test_loading_and_segmenting_leave_torch_threads_alone(rule_model, boxes):
     assert torch.get_num_threads() == before  # a call applies its own setting and restores the caller's
     with pytest.raises(InputError, match="number of threads must be a positive integer"):
         Segmenter.load(rule_model, num_threads=0)
+
+
+# --- a bin interior limits the labels: --cell (measured once) and --localize (found in each scan) -----------
+
+def _left_cell(x_max=0.045):
+    """A Cell whose interior is x in [-5, x_max] mm over the whole scene: the large box inside, the small out."""
+    from binseg.localization import Cell
+
+    polygon = np.array([[-0.005, -0.005], [x_max, -0.005], [x_max, 0.085], [-0.005, 0.085]])
+    return Cell(kind="bin", floor_plane=np.array([0.0, 0.0, 1.0, 0.0]), support_plane=None,
+                inner_polygon_xy=polygon, floor_polygon_xy=polygon, rim_z=0.05, floor_z=0.0,
+                roi=(0.0, 0.1, 0.0, 0.08))
+
+
+def test_a_cell_makes_everything_outside_its_interior_background(rule_model, boxes):
+    segmenter = Segmenter.load(rule_model, cell=_left_cell())
+    result = segmenter.segment(boxes.points)
+    inside = boxes.points[:, 0] < 0.045  # by hand: the polygon's x edge; the points lie on 2 mm steps
+    assert np.array_equal(result.labels, np.where(inside, boxes.labels, BACKGROUND))
+    assert result.labels[boxes.labels == WORKPIECE].any() and not result.labels[~inside].any()
+    # The same cell cuts the grid mask: no workpiece cell right of the interior.
+    x, _ = result.prepared.depth_map.grid.cell_centres()
+    assert not result.cell_mask[:, x > 0.046].any() and result.cell_mask[:, x < 0.044].any()
+    assert result.frame_mask.sum() == result.cell_mask.sum()
+
+
+def test_segment_command_takes_a_cell_file_and_reports_it(tmp_path, rule_model, boxes):
+    from binseg.localization import write_cell
+
+    np.save(tmp_path / "scan.npy", boxes.points)
+    cell_file = write_cell(tmp_path / "cell.json", _left_cell())
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(rule_model), "--out", str(out),
+                 "--cell", str(cell_file)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["bin"]["source"] == "cell" and report["bin"]["roi"] == [0.0, 0.1, 0.0, 0.08]
+    inside = boxes.points[:, 0] < 0.045
+    assert np.array_equal(np.load(out / "labels.npy"), np.where(inside, boxes.labels, BACKGROUND))
+    overlay = cv2.imread(str(out / "overlay.png"))
+    assert overlay is not None and (overlay[..., 1] > overlay[..., 2] + 60).any()  # the green interior outline
+
+
+def test_a_broken_cell_file_exits_2_naming_it(tmp_path, capsys, rule_model, boxes):
+    np.save(tmp_path / "scan.npy", boxes.points)
+    (tmp_path / "cell.json").write_text('{"version": 1, "kind": "bin"}')
+    out = tmp_path / "out"
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(rule_model), "--out", str(out),
+                 "--cell", str(tmp_path / "cell.json")]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "cell.json" in error and len(error.splitlines()) == 1 and not out.exists()
+
+
+def test_localize_limits_labels_to_the_detected_interior(tmp_path):
+    from dataclasses import replace
+
+    from binseg.localization import detect_bin
+    from binseg.localization.scenes import make_tote_scene, random_tote_scene
+
+    points = make_tote_scene(random_tote_scene(3, num_parts=6))
+    detection = detect_bin(points)
+    assert detection.is_bin
+    # The height rule on a frame that holds the whole view (a tote on a table, about 1.3 m across).
+    model = save_height_rule_checkpoint(tmp_path / "rule256.pt", replace(PREPROCESS, frame_size=256,
+                                                                           pixel_size_rule="auto"))
+    result = Segmenter.load(model, localize=True).segment(points)
+    assert result.region is not None and "localize" in result.timings_ms
+    outside = ~detection.interior_mask(points)
+    assert outside.any() and not result.labels[outside].any() and result.labels.any()
+    # Without localizing, the same model labels the rim and what stands around the bin workpiece too.
+    assert Segmenter.load(model).segment(points).labels[outside].any()
