@@ -290,6 +290,69 @@ def test_output_folder_with_other_files_is_not_touched(tmp_path, capsys):
 
 # --- CLI ---------------------------------------------------------------------------------------------------
 
+_TINY = ["--scans", "1", "--bin", "euro_eighth", "--workpiece", "washer", "--parts", "1", "--resolution", "16",
+         "--no-pictures"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--scans-per-scene", "-2"], "scans per scene must be an integer in 1..1000, got -2"),
+    (["--scans-per-scene", "0"], "scans per scene must be an integer in 1..1000, got 0"),
+    (["--scans-per-scene", "1001"], "scans per scene must be"),
+    (["--scans", "0"], "number of scans must be an integer in 1..1000000, got 0"),
+    (["--scans", "-5"], "number of scans must be"),
+    (["--scans", "1000001"], "number of scans must be"),
+    (["--resolution", "3"], "resolution must be an integer number of pixels in 8..4096, got 3"),
+    (["--resolution", "5000"], "resolution must be"),
+    (["--parts", "-1"], "number of parts must be an integer in 0..1000, got -1"),
+    (["--parts", "100000"], "number of parts must be"),
+    (["--seed", "-1"], "seed must be a non-negative integer, got -1"),
+    (["--workers", "0"], "workers must be an integer in 1..1024, got 0"),
+    (["--workers", "-3"], "workers must be"),
+    (["--shard", "2/2"], "shard must be I/N with 0 <= I < N, got 2/2"),
+    (["--shard", "a/b"], "shard must be I/N with integers"),
+    (["--views-per-fill", "0"], "views per fill level must be an integer in 1..1000, got 0"),
+    (["--bin", "crate"], "unknown bin 'crate'"),
+    (["--workpiece", "sprocket"], "unknown workpiece 'sprocket'"),
+    (["--tilt-deg", "5"], "--tilt-deg fix factors of randomized scenes; add --randomize"),
+    (["--randomize", "--tilt-deg", "80"], "--tilt-deg must be a number in"),
+    (["--randomize", "--bin-style", "builtin", "--bin", "EMPTY_FOLDER"], "holds no mesh file"),
+])
+def test_every_bad_option_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, bad, message):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "data"
+    argv = ["simulate", "--out", str(out), *_TINY, *[str(empty) if a == "EMPTY_FOLDER" else a for a in bad]]
+    # later occurrences of a flag win in argparse, so the bad value overrides _TINY's
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_corrected_rerun_is_not_refused(tmp_path, capsys):
+    out, empty = tmp_path / "data", tmp_path / "empty"
+    out.mkdir()
+    empty.mkdir()
+    assert main(["simulate", "--out", str(out), *_TINY, "--scans-per-scene", "-2"]) == 2
+    assert main(["simulate", "--out", str(out), *_TINY, "--randomize", "--bin", str(empty)]) == 2
+    assert list(out.iterdir()) == []
+    assert main(["simulate", "--out", str(out), *_TINY, "--scans-per-scene", "1"]) == 0
+    assert len(layout.list_scan_dirs(out)) == 1
+
+
+def test_camera_height_and_units_are_checked_before_writing(tmp_path):
+    for options, message in ((dict(camera_height=0.0), "camera height must be"),
+                             (dict(camera_height=float("nan")), "camera height must be"),
+                             (dict(units="furlong"), "units must be one of m, cm, mm, inch"),
+                             (dict(bin_units="yard"), "bin units must be one of"),
+                             (dict(num_scans=2.5), "number of scans must be"),
+                             (dict(num_scans=True), "number of scans must be")):
+        with pytest.raises(InputError, match=message):
+            simulate_dataset(tmp_path / "d", **{**OPTIONS, **options})
+    assert not (tmp_path / "d").exists()
+
+
+
 def test_cli_list_simulate_and_preview(tmp_path, capsys):
     assert main(["simulate", "--list"]) == 0
     text = capsys.readouterr().out

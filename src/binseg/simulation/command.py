@@ -68,8 +68,9 @@ def _yes_no(text: str) -> bool:
 def register(subparsers) -> None:
     from binseg.simulation.noise import NOISE_MODELS
     from binseg.simulation.randomize import FACTORS
-    from binseg.simulation.scene import SCANS_PER_SCENE
+    from binseg.simulation.scene import RANDOMIZED_SCANS_PER_SCENE, SCANS_PER_SCENE
     from binseg.simulation.sensor import RESOLUTION
+    from binseg.types import UNITS
 
     parser = subparsers.add_parser(
         "simulate", help="simulated training data: parts dropped into a bin, scanned with sensor noise",
@@ -83,15 +84,17 @@ def register(subparsers) -> None:
                              "bins, or a folder of mesh files to draw from)")
     parser.add_argument("--workpiece", type=str, default="plate_holes",
                         help="built-in part name, 'random', or a CAD file (default plate_holes)")
-    parser.add_argument("--units", choices=("m", "cm", "mm", "inch"), default="mm", help="units of a workpiece CAD file (default mm)")
-    parser.add_argument("--bin-units", choices=("m", "cm", "mm", "inch", "auto"), default=None,
+    parser.add_argument("--units", choices=tuple(UNITS), default="mm", help="units of a workpiece CAD file (default mm)")
+    parser.add_argument("--bin-units", choices=(*UNITS, "auto"), default=None,
                         help="units of a bin mesh file (default m; with --randomize auto: guessed from the size)")
     parser.add_argument("--noise", choices=tuple(NOISE_MODELS), default=None,
                         help="sensor noise model (default phoxi; with --randomize each sensor's own)")
     parser.add_argument("--seed", type=int, default=0, help="dataset seed (default 0)")
     parser.add_argument("--resolution", type=int, default=RESOLUTION, help=f"camera image side in pixels (default {RESOLUTION})")
-    parser.add_argument("--scans-per-scene", type=int, default=SCANS_PER_SCENE,
-                        help=f"scans at rising fill levels of one drop sequence (default {SCANS_PER_SCENE})")
+    parser.add_argument("--scans-per-scene", type=int, default=None,
+                        help=f"scans at rising fill levels of one drop sequence (default {SCANS_PER_SCENE}; with "
+                             f"--randomize {RANDOMIZED_SCANS_PER_SCENE}, which shares each scene's physics among "
+                             "more scans)")
     parser.add_argument("--parts", type=int, default=None, help="parts in the full bin (default: random up to a full bin)")
     parser.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     parser.add_argument("--shard", type=str, default=None, metavar="I/N", help="write only shard I of N (0-based)")

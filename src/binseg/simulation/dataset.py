@@ -16,12 +16,17 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io import layout
-from binseg.simulation.scene import SCANS_PER_SCENE, simulate_scene
+from binseg.simulation.bins import resolve_bin
+from binseg.simulation.scene import (RANDOMIZED_SCANS_PER_SCENE, SCANS_PER_SCENE, _is_int_in, check_part_fits,
+                                    check_scene_options, simulate_scene)
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION
 
 log = logging.getLogger(__name__)
 
 DATASET_KIND = "binseg-simulation"
+#: Scan ids are zero-padded to 6 digits (io/layout.py), so a dataset holds at most a million scans.
+MAX_SCANS = 1_000_000
+MAX_WORKERS = 1024
 
 
 def parse_shard(text: str | tuple | None) -> tuple[int, int] | None:
@@ -114,9 +119,29 @@ def _run_job(job: _Job) -> int:
     return written
 
 
+def _check_randomized_scene(bin, bin_units, factors: dict, part_model, seed: int) -> None:
+    """Plan scene 0 (no physics, no rendering) so that a bin, bin folder or factor combination that cannot
+    make a scene is refused before anything is written; each mesh of a bin folder is read once."""
+    from binseg.simulation.randomize import MESH_SUFFIXES, _mesh_files, load_mesh_bin, plan_scene
+    from binseg.simulation.workpieces import Workpiece
+
+    if bin is not None:
+        path = Path(str(bin))
+        if path.is_dir():
+            for mesh in _mesh_files(path):
+                load_mesh_bin(mesh, bin_units or "auto")
+        elif path.suffix.lower() in MESH_SUFFIXES:
+            load_mesh_bin(path, bin_units or "auto")
+        else:
+            resolve_bin(str(bin))
+    plan = plan_scene(seed=scene_seed(seed, 0), fixed=factors, bin=bin, bin_units=bin_units or "auto")
+    if isinstance(part_model, Workpiece):
+        check_part_fits(plan.bin, part_model)
+
+
 def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None, workpiece: str = "plate_holes",
                      noise: str | None = None, seed: int = 0, resolution: int = RESOLUTION,
-                     scans_per_scene: int = SCANS_PER_SCENE, num_parts: int | None = None, units: str = "mm",
+                     scans_per_scene: int | None = None, num_parts: int | None = None, units: str = "mm",
                      bin_units: str | None = None, camera_height: float = CAMERA_HEIGHT, workers: int = 1,
                      shard: str | tuple | None = None, pictures: bool = True, progress: bool = True,
                      randomize: bool = False, factors: dict | None = None, views_per_fill: int = 1,
@@ -127,33 +152,33 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
     bin, workpiece : names or mesh files (see simulate_scene; with randomize, bin may be a folder of
     meshes or None for procedural bins); noise : "ideal", "phoxi", ... (None: phoxi, or each sensor's own).
     workers : local processes. shard : "I/N" to write only this machine's part of the dataset.
-    pictures : also write depth.png and labels.png per scan.
+    scans_per_scene : None: SCANS_PER_SCENE (4), or with randomize RANDOMIZED_SCANS_PER_SCENE (8), since a
+        randomized scene's physics is shared by all its scans. pictures : also write depth.png and labels.png.
     randomize, factors, views_per_fill, crop_to_bin : see simulate_scene.
     """
-    from binseg.simulation.bins import resolve_bin
     from binseg.simulation.noise import resolve_noise
-    from binseg.simulation.scene import check_part_fits
     from binseg.simulation.workpieces import Workpiece, resolve_workpiece
 
     out = Path(out)
-    if isinstance(num_scans, bool) or int(num_scans) != num_scans or num_scans < 1:
-        raise InputError(f"number of scans must be a positive integer, got {num_scans!r}")
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise InputError(f"workers must be a positive integer, got {workers!r}")
+    if scans_per_scene is None:
+        scans_per_scene = RANDOMIZED_SCANS_PER_SCENE if randomize else SCANS_PER_SCENE
+    # Every option is checked, and every name and file resolved, before the first file is written: a refused
+    # run leaves the folder as it was, so the corrected rerun is not refused as "other settings".
+    if not _is_int_in(num_scans, 1, MAX_SCANS):
+        raise InputError(f"number of scans must be an integer in 1..{MAX_SCANS}, got {num_scans!r}")
+    if not _is_int_in(workers, 1, MAX_WORKERS):
+        raise InputError(f"workers must be an integer in 1..{MAX_WORKERS}, got {workers!r}")
+    check_scene_options(resolution=resolution, scans_per_scene=scans_per_scene, views_per_fill=views_per_fill,
+                        num_parts=num_parts, seed=seed, camera_height=camera_height, units=units,
+                        bin_units=bin_units)
+    num_scans, scans_per_scene = int(num_scans), int(scans_per_scene)
     shard = parse_shard(shard)
-    # Resolve every name and file here, once, so bad input fails before any work or any file is written.
     part_model = resolve_workpiece(workpiece, units=units)
     if randomize:
         from binseg.simulation.randomize import check_factors
 
         factors = check_factors(factors)
-        if bin is not None and not Path(str(bin)).is_dir():
-            from binseg.simulation.randomize import MESH_SUFFIXES, load_mesh_bin
-
-            if Path(str(bin)).suffix.lower() in MESH_SUFFIXES:
-                load_mesh_bin(Path(str(bin)), bin_units or "auto")
-            else:
-                resolve_bin(str(bin))
+        _check_randomized_scene(bin, bin_units, factors, part_model, seed)
         noise_record = None if noise is None else resolve_noise(noise).to_json()
     else:
         if factors:
@@ -162,8 +187,6 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
         noise_record = resolve_noise("phoxi" if noise is None else noise).to_json()
         if isinstance(part_model, Workpiece):
             check_part_fits(bin_model, part_model)
-    if isinstance(views_per_fill, bool) or int(views_per_fill) != views_per_fill or views_per_fill < 1:
-        raise InputError(f"views per fill level must be a positive integer, got {views_per_fill!r}")
     settings = {"bin": None if bin is None else str(bin), "workpiece": str(workpiece), "noise": noise_record,
                 "seed": int(seed), "resolution": int(resolution), "scans_per_scene": int(scans_per_scene),
                 "num_parts": None if num_parts is None else int(num_parts), "units": units, "bin_units": bin_units,

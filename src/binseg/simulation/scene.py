@@ -20,7 +20,7 @@ from binseg.simulation.bins import Bin, resolve_bin
 from binseg.simulation.noise import NoiseModel, apply_noise, resolve_noise
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION, Camera, RayScene, camera_rays, look_down_camera
 from binseg.simulation.workpieces import RANDOM_NAME, Workpiece, random_workpiece, resolve_workpiece
-from binseg.types import BACKGROUND, IGNORE, WORKPIECE
+from binseg.types import BACKGROUND, IGNORE, UNITS, WORKPIECE
 
 SEMANTIC_NONE, SEMANTIC_FLOOR, SEMANTIC_BIN, SEMANTIC_WORKPIECE = 0, 1, 2, 3
 #: The fullest box holds this many parts at most (the paper: 30 to 130 depending on sizes).
@@ -29,6 +29,11 @@ MIN_FULL_PARTS = 5
 #: Fraction of the bin volume a loose pile of parts fills, counted with each part's bounding box.
 PACKING = 0.25
 SCANS_PER_SCENE = 4
+#: With randomize, physics dominates a scene's time and every scan of a scene shares it: 8 scans per scene
+#: reach >= 30 scans/min on one process (docs/SIMULATION.md, "Throughput of randomized scenes").
+RANDOMIZED_SCANS_PER_SCENE = 8
+#: Bounds of the numbers a user may ask for: beyond them a scene would not fit in memory or never end.
+MAX_RESOLUTION, MAX_SCANS_PER_SCENE, MAX_PARTS_ASKED = 4096, 1000, 1000
 
 
 def _version() -> str:
@@ -146,6 +151,35 @@ def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator) -> list[Wo
     return [workpiece] * num_parts
 
 
+def _is_int_in(value, low: int, high: int) -> bool:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float, np.floating)):
+        return False
+    return bool(np.isfinite(value)) and int(value) == value and low <= value <= high
+
+
+def check_scene_options(*, resolution=RESOLUTION, scans_per_scene=SCANS_PER_SCENE, views_per_fill=1,
+                        num_parts=None, seed=0, camera_height=CAMERA_HEIGHT, units="mm", bin_units=None) -> None:
+    """Refuse a bad number or unit name of a scene with one InputError (simulate_scene's arguments)."""
+    if not _is_int_in(resolution, 8, MAX_RESOLUTION):
+        raise InputError(f"resolution must be an integer number of pixels in 8..{MAX_RESOLUTION}, got {resolution!r}")
+    if not _is_int_in(scans_per_scene, 1, MAX_SCANS_PER_SCENE):
+        raise InputError(f"scans per scene must be an integer in 1..{MAX_SCANS_PER_SCENE}, got {scans_per_scene!r}")
+    if not _is_int_in(views_per_fill, 1, MAX_SCANS_PER_SCENE):
+        raise InputError(f"views per fill level must be an integer in 1..{MAX_SCANS_PER_SCENE}, got {views_per_fill!r}")
+    if num_parts is not None and not _is_int_in(num_parts, 0, MAX_PARTS_ASKED):
+        raise InputError(f"number of parts must be an integer in 0..{MAX_PARTS_ASKED}, got {num_parts!r}")
+    # numpy seeds (default_rng, SeedSequence) must be non-negative integers.
+    if not _is_int_in(seed, 0, 2**63 - 1):
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(camera_height, bool) or not isinstance(camera_height, (int, float, np.number)) \
+            or not (np.isfinite(camera_height) and 0 < camera_height <= 20):
+        raise InputError(f"camera height must be a number of metres in (0, 20], got {camera_height!r}")
+    if units not in UNITS:
+        raise InputError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    if bin_units is not None and bin_units not in (*UNITS, "auto"):
+        raise InputError(f"bin units must be one of {', '.join(UNITS)}, auto, got {bin_units!r}")
+
+
 def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path | Workpiece = "plate_holes",
                    num_parts: int | None = None, noise: str | NoiseModel | None = None, seed: int = 0,
                    resolution: int = RESOLUTION, scans_per_scene: int = SCANS_PER_SCENE,
@@ -181,14 +215,9 @@ def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path
     """
     from binseg.simulation.physics import DropPhysics
 
-    if isinstance(resolution, bool) or int(resolution) != resolution or not 8 <= resolution <= 4096:
-        raise InputError(f"resolution must be an integer number of pixels in 8..4096, got {resolution!r}")
-    if isinstance(scans_per_scene, bool) or int(scans_per_scene) != scans_per_scene or scans_per_scene < 1:
-        raise InputError(f"scans per scene must be a positive integer, got {scans_per_scene!r}")
-    if isinstance(views_per_fill, bool) or int(views_per_fill) != views_per_fill or views_per_fill < 1:
-        raise InputError(f"views per fill level must be a positive integer, got {views_per_fill!r}")
-    if num_parts is not None and (int(num_parts) != num_parts or not 0 <= num_parts <= 1000):
-        raise InputError(f"number of parts must be an integer in 0..1000, got {num_parts!r}")
+    check_scene_options(resolution=resolution, scans_per_scene=scans_per_scene, views_per_fill=views_per_fill,
+                        num_parts=num_parts, seed=seed, camera_height=camera_height, units=units,
+                        bin_units=bin_units)
     if factors and not randomize:
         raise InputError("scene factors need randomize=True (--randomize)")
     part_model = resolve_workpiece(workpiece, units=units)
