@@ -4,6 +4,8 @@ resume, bad input, CLI. Small bins, few parts, 32-96 pixel images."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -200,6 +202,46 @@ def test_resume_redoes_only_incomplete_scans(tmp_path):
     simulate_dataset(out, **OPTIONS)
     assert _files(out) == before
     assert kept.stat().st_mtime_ns == stamp
+
+
+def _plant_temp(folder, target_name):
+    from binseg.io.atomic import _create_temp
+
+    descriptor, temp = _create_temp(folder, target_name)  # the very names a killed atomic write leaves
+    os.write(descriptor, b"half a file")
+    os.close(descriptor)
+    return Path(temp)
+
+
+def test_resume_removes_stale_temp_files_of_this_dataset_only(tmp_path):
+    out = simulate_dataset(tmp_path / "d", **OPTIONS)
+    before = _files(out)
+    scan0, scan1 = layout.scan_dir(out, 0), layout.scan_dir(out, 1)
+    stale = [_plant_temp(scan0, "depth.png"), _plant_temp(scan1, "cloud.npz"), _plant_temp(out, "dataset.json")]
+    layout.scan_json_path(scan1).unlink()   # scan 1 killed mid-write: its temp file and no marker
+    keep = [scan0 / "notes.tmp", scan0 / ".depth.png.not-hex.tmp", out / "README.tmp", scan0 / ".depth.png.tmp"]
+    for path in keep:
+        path.write_text("a user's file")
+    outside = _plant_temp(tmp_path, "depth.png")   # beside the dataset, not in it
+    simulate_dataset(out, **OPTIONS)
+    assert not any(path.exists() for path in stale)
+    assert all(path.read_text() == "a user's file" for path in keep) and outside.exists()
+    assert {k: v for k, v in _files(out).items() if out / k not in keep} == before
+
+
+def test_temp_files_are_left_while_another_simulate_writes_into_the_folder(tmp_path):
+    fcntl = pytest.importorskip("fcntl")
+    out = simulate_dataset(tmp_path / "d", **OPTIONS)
+    live = _plant_temp(layout.scan_dir(out, 0), "depth.png")
+    descriptor = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_SH)   # as a running simulate (another shard) holds it
+        simulate_dataset(out, **OPTIONS)
+        assert live.exists()
+    finally:
+        os.close(descriptor)
+    simulate_dataset(out, **OPTIONS)
+    assert not live.exists()
 
 
 def test_shards_are_disjoint_and_merge_to_the_whole(tmp_path):

@@ -7,8 +7,11 @@ takes the scenes with s % N == I) produces the same files, and shards merge by c
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -193,6 +196,70 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
                 "camera_height": float(camera_height), "randomize": bool(randomize), "factors": dict(factors or {}),
                 "views_per_fill": int(views_per_fill), "crop_to_bin": bool(crop_to_bin)}
     _check_output_folder(out, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    with _lock_and_clean(out):
+        _simulate_into(out, settings, num_scans=num_scans, scans_per_scene=scans_per_scene, shard=shard,
+                       workers=int(workers), progress=progress,
+                       options={"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed),
+                                "resolution": int(resolution), "scans_per_scene": scans_per_scene,
+                                "num_parts": num_parts, "units": units, "bin_units": bin_units,
+                                "camera_height": float(camera_height), "pictures": pictures,
+                                "randomize": bool(randomize), "factors": dict(factors or {}),
+                                "views_per_fill": int(views_per_fill), "crop_to_bin": bool(crop_to_bin)})
+    return out
+
+
+#: binseg.io.atomic's temp names: ".<target name>.<12 hex digits>.tmp" beside the target.
+_TEMP_NAME = re.compile(r"\..+\.[0-9a-f]{12}\.tmp")
+
+
+def _remove_stale_temp_files(out: Path) -> None:
+    """Delete temp files that a killed run left in this dataset (only binseg's temp names, only in the
+    dataset folder and its scan folders; symlinks are never followed)."""
+    folders = [out, layout.scans_root(out)]
+    if layout.scans_root(out).is_dir() and not layout.scans_root(out).is_symlink():
+        folders += [p for p in layout.scans_root(out).iterdir() if p.is_dir() and not p.is_symlink()]
+    removed = 0
+    for folder in folders:
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if _TEMP_NAME.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+                path.unlink(missing_ok=True)
+                removed += 1
+    if removed:
+        log.info("removed %d temp file%s left by an interrupted run", removed, "" if removed == 1 else "s")
+
+
+@contextlib.contextmanager
+def _lock_and_clean(out: Path):
+    """Hold a shared lock on the dataset folder while writing into it; remove stale temp files first.
+
+    A temp file is stale only when no other process writes into the folder (shards may share one), so the
+    cleanup runs under the exclusive lock, and is skipped while another simulate holds the folder. Without
+    flock (Windows) there is no other run to ask, and the cleanup always runs."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        _remove_stale_temp_files(out)
+        yield
+        return
+    descriptor = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _remove_stale_temp_files(out)
+        except BlockingIOError:
+            log.info("another simulate is writing into %s: its temp files are left alone", out)
+        # Shared from here on: other shards may join, and none of them may clean up under this run.
+        fcntl.flock(descriptor, fcntl.LOCK_SH)
+        yield
+    finally:
+        os.close(descriptor)
+
+
+def _simulate_into(out: Path, settings: dict, *, num_scans: int, scans_per_scene: int, shard, workers: int,
+                   progress: bool, options: dict) -> None:
     from binseg import __version__
 
     from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
@@ -203,11 +270,6 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
                                     "simulation": settings, "binseg_version": __version__,
                                     "semantic_classes": semantic,
                                     "scan_ids": "scene s holds scans s*scans_per_scene ... (s+1)*scans_per_scene-1"})
-    options = {"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed), "resolution": int(resolution),
-               "scans_per_scene": int(scans_per_scene), "num_parts": num_parts, "units": units,
-               "bin_units": bin_units, "camera_height": float(camera_height), "pictures": pictures,
-               "randomize": bool(randomize), "factors": dict(factors or {}), "views_per_fill": int(views_per_fill),
-               "crop_to_bin": bool(crop_to_bin)}
     jobs = []
     for scene in range(math.ceil(num_scans / scans_per_scene)):
         if shard is not None and scene % shard[1] != shard[0]:
@@ -219,8 +281,7 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
     total = sum(sum(not layout.is_scan_complete(out, i) for i in job.scan_ids) for job in jobs)
     log.info("simulating %d scans in %d scenes (%s)", total, len(jobs),
              "nothing to do" if not jobs else f"{workers} worker{'s' if workers > 1 else ''}")
-    _run_jobs(jobs, total, workers=int(workers), progress=progress)
-    return out
+    _run_jobs(jobs, total, workers=workers, progress=progress)
 
 
 def _run_jobs(jobs: list[_Job], total: int, *, workers: int, progress: bool) -> None:
