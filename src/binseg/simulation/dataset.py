@@ -12,6 +12,8 @@ import logging
 import math
 import os
 import re
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -297,14 +299,60 @@ def _run_jobs(jobs: list[_Job], total: int, *, workers: int, progress: bool) -> 
 
         # spawn, not fork: Open3D and pybullet keep threads and state that a forked child must not inherit.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                                 initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_run_job, job) for job in jobs]
             for future in as_completed(futures):
                 bar.update(future.result())
 
 
-def _init_worker() -> None:
-    import os
-
+def _init_worker(parent_pid: int) -> None:
     # One thread per worker process: the workers are the parallelism.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _die_with_parent(parent_pid)
+
+
+#: prctl option from <linux/prctl.h>: deliver a signal to this process when its parent dies.
+_PR_SET_PDEATHSIG = 1
+#: Seconds between the watchdog's looks at the parent.
+_PARENT_POLL_S = 0.5
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when the simulate process that started it dies, even by kill -9 (which runs no
+    cleanup in the parent): a worker left alone would go on simulating and writing into the dataset.
+
+    Linux: the kernel sends SIGKILL at the parent's death (prctl PR_SET_PDEATHSIG). Everywhere, a daemon
+    thread also watches the parent pid, as a fallback where prctl is missing or the signal was lost."""
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no usable libc; the watchdog remains
+            pass
+    # The parent may have died before prctl took effect: then this process was already adopted.
+    if not _is_parent_alive(parent_pid):
+        os._exit(1)
+
+    def watch() -> None:
+        while _is_parent_alive(parent_pid):
+            time.sleep(_PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="binseg-parent-watchdog", daemon=True).start()
+
+
+def _is_parent_alive(parent_pid: int) -> bool:
+    if os.name == "posix":
+        # An orphan is adopted by init or a subreaper, so a changed parent pid means the parent died.
+        return os.getppid() == parent_pid
+    try:  # pragma: no cover - Windows: the parent pid never changes, ask whether the process exists
+        import psutil
+    except ImportError:  # pragma: no cover
+        return True
+    return psutil.pid_exists(parent_pid)  # pragma: no cover
