@@ -278,3 +278,20 @@ def test_cli_randomize_fixes_factors_and_preview_shows_them(tmp_path, capsys):
     assert main(["simulate", "--out", str(no_bin), "--scans", "1", "--randomize", "--no-bin", "--workpiece", "washer",
                  "--parts", "2", "--resolution", "24", "--scans-per-scene", "1", "--no-pictures"]) == 0
     assert read_bin_truth(layout.scan_dir(no_bin, 0))["kind"] == "flat_surface"
+
+
+def test_randomize_defaults_to_8_scans_per_scene(tmp_path):
+    out = tmp_path / "data"
+    assert main(["simulate", "--out", str(out), "--scans", "9", "--randomize", "--workpiece", "washer", "--parts", "1",
+                 "--resolution", "16", "--no-pictures"]) == 0
+    assert layout.read_dataset_info(out)["simulation"]["scans_per_scene"] == 8
+    last_of_first, first_of_second = (layout.read_scan(layout.scan_dir(out, i)).meta for i in (7, 8))
+    assert (last_of_first["scene"], last_of_first["scan_in_scene"]) == (0, 7)
+    assert (first_of_second["scene"], first_of_second["scan_in_scene"]) == (1, 0)
+    # without --randomize the default stays 4; an explicit value wins in both
+    assert main(["simulate", "--out", str(tmp_path / "fixed"), "--scans", "1", "--bin", "euro_eighth", "--workpiece",
+                 "washer", "--parts", "1", "--resolution", "16", "--no-pictures"]) == 0
+    assert layout.read_dataset_info(tmp_path / "fixed")["simulation"]["scans_per_scene"] == 4
+    assert main(["simulate", "--out", str(tmp_path / "three"), "--scans", "1", "--randomize", "--workpiece", "washer",
+                 "--parts", "1", "--resolution", "16", "--no-pictures", "--scans-per-scene", "3"]) == 0
+    assert layout.read_dataset_info(tmp_path / "three")["simulation"]["scans_per_scene"] == 3
