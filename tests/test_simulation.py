@@ -288,6 +288,15 @@ def test_bad_cad_files_are_refused_clearly(tmp_path):
     assert load_workpiece(big, units="mm").extents.max() == pytest.approx(0.12)
 
 
+def test_cad_units_scale_by_hand(tmp_path):
+    for units, side, metres in (("m", 0.1, 0.1), ("cm", 10, 0.1), ("mm", 100, 0.1), ("inch", 4, 0.1016)):
+        path = tmp_path / f"cube_{units}.stl"
+        trimesh.creation.box(extents=(side, side, side / 4)).export(path)
+        assert load_workpiece(path, units=units).extents.max() == pytest.approx(metres)
+    with pytest.raises(InputError, match="units must be one of m, cm, mm, inch, got 'furlong'"):
+        load_workpiece(tmp_path / "cube_mm.stl", units="furlong")
+
+
 def test_part_larger_than_bin_is_refused(tmp_path):
     big = tmp_path / "beam.stl"
     trimesh.creation.box(extents=(600, 400, 20)).export(big)

@@ -23,7 +23,7 @@ from binseg.simulation.randomize import FACTORS, SCENE_FACTORS, check_factors, d
 from binseg.simulation.sensor import SENSORS, aimed_camera, sensor_intrinsics  # noqa: E402
 from binseg.simulation.truth import read_bin_truth  # noqa: E402
 from binseg.simulation.workpieces import builtin_workpiece  # noqa: E402
-from binseg.types import BACKGROUND, IGNORE, WORKPIECE  # noqa: E402
+from binseg.types import BACKGROUND, IGNORE, SEMANTIC_CLASSES, WORKPIECE  # noqa: E402
 
 TINY = dict(workpiece="washer", num_parts=3, resolution=40, scans_per_scene=2, views_per_fill=2, randomize=True)
 #: A soft, damaged-looking drafted tote on a table: every outline feature at once.
@@ -191,7 +191,8 @@ def test_labels_are_exact_in_a_cluttered_randomized_scene():
         valid = np.isfinite(scan.points).all(axis=-1)
         assert ((scan.labels == WORKPIECE) == ((scan.semantic == 3) & valid)).all()
         assert (scan.labels[valid & (scan.semantic != 3)] == BACKGROUND).all() and (scan.labels[~valid] == IGNORE).all()
-        assert {1, 2, 3} <= set(np.unique(scan.semantic))
+        assert {1, 2, 3} <= set(np.unique(scan.semantic)) <= set(SEMANTIC_CLASSES)
+        assert scan.meta["semantic_classes"] == {str(value): name for value, name in SEMANTIC_CLASSES.items()}
         for record in scan.meta["parts"]:
             pose = np.asarray(record["T_world_from_part"])
             pixels = scan.instances == record["instance"]
@@ -200,6 +201,8 @@ def test_labels_are_exact_in_a_cluttered_randomized_scene():
         inside = shapely_geometry.Polygon(read_bin_truth(scan)["inner_rim_polygon_xy"])
         for record in scan.meta["parts"]:
             assert inside.contains(shapely_geometry.Point(np.asarray(record["T_world_from_part"])[:2, 3]))
+    seen = {SEMANTIC_CLASSES[value] for scan in scans for value in np.unique(scan.semantic)}
+    assert {"neighbour bin", "clutter", "robot"} <= seen          # the surroundings carry the table's ids
 
 
 # --- sensors and cameras -------------------------------------------------------------------------------------

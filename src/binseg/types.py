@@ -16,8 +16,9 @@ BACKGROUND = 0
 WORKPIECE = 1
 IGNORE = 255
 CLASS_NAMES = ("background", "workpiece")
-#: The simulator's per-point semantic classes (cloud.npz "semantic"), by value.
-SEMANTIC_CLASSES = {0: "none", 1: "floor", 2: "bin", 3: "workpiece"}
+#: The simulator's per-point semantic classes (cloud.npz "semantic"), by value; 4-6 are randomized cells'
+#: surroundings (simulation/surroundings.py). All but "workpiece" are labelled background.
+SEMANTIC_CLASSES = {0: "none", 1: "floor", 2: "bin", 3: "workpiece", 4: "neighbour bin", 5: "clutter", 6: "robot"}
 #: Length units a file may be in, as metres per unit (read_cloud's --units, CAD files).
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 

@@ -264,13 +264,9 @@ def _simulate_into(out: Path, settings: dict, *, num_scans: int, scans_per_scene
                    progress: bool, options: dict) -> None:
     from binseg import __version__
 
-    from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
-
-    semantic = {**{str(k): v for k, v in layout.SEMANTIC_CLASSES.items()}, str(SEMANTIC_NEIGHBOUR): "neighbour bin",
-                str(SEMANTIC_CLUTTER): "clutter", str(SEMANTIC_ROBOT): "robot"}
+    # write_dataset_info adds the semantic classes (types.SEMANTIC_CLASSES), as for every dataset.
     layout.write_dataset_info(out, {"name": out.name, "source": "sim", "kind": DATASET_KIND,
                                     "simulation": settings, "binseg_version": __version__,
-                                    "semantic_classes": semantic,
                                     "scan_ids": "scene s holds scans s*scans_per_scene ... (s+1)*scans_per_scene-1"})
     jobs = []
     for scene in range(math.ceil(num_scans / scans_per_scene)):

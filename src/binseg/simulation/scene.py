@@ -2,7 +2,8 @@
 
 simulate_scene(bin=..., workpiece=..., ...) -> list[Scan] (in memory; dataset.py writes them). Each Scan:
 points (H, W, 3) float32 world frame (z up, floor top at z = 0), NaN = no return; labels (H, W) uint8
-0 / 1 / 255 (no return); semantic (H, W) uint8 0 none, 1 floor, 2 bin, 3 workpiece; instances (H, W)
+0 / 1 / 255 (no return); semantic (H, W) uint8 by types.SEMANTIC_CLASSES (0 none, 1 floor, 2 bin,
+3 workpiece, 4-6 a randomized cell's neighbour bins, clutter, robot); instances (H, W)
 uint16 (k = part k, 0 = no part). Semantic and instances describe the surface each pixel looks at, also
 where the sensor returned nothing.
 """
@@ -20,9 +21,11 @@ from binseg.simulation.bins import Bin, resolve_bin
 from binseg.simulation.noise import NoiseModel, apply_noise, resolve_noise
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION, Camera, RayScene, camera_rays, look_down_camera
 from binseg.simulation.workpieces import RANDOM_NAME, Workpiece, random_workpiece, resolve_workpiece
-from binseg.types import BACKGROUND, IGNORE, UNITS, WORKPIECE
+from binseg.types import BACKGROUND, IGNORE, SEMANTIC_CLASSES, UNITS, WORKPIECE
 
-SEMANTIC_NONE, SEMANTIC_FLOOR, SEMANTIC_BIN, SEMANTIC_WORKPIECE = 0, 1, 2, 3
+_SEMANTIC_ID = {name: value for value, name in SEMANTIC_CLASSES.items()}
+SEMANTIC_NONE, SEMANTIC_FLOOR, SEMANTIC_BIN, SEMANTIC_WORKPIECE = (
+    _SEMANTIC_ID[name] for name in ("none", "floor", "bin", "workpiece"))
 #: The fullest box holds this many parts at most (the paper: 30 to 130 depending on sizes).
 MAX_PARTS = 130
 MIN_FULL_PARTS = 5
@@ -297,14 +300,10 @@ def _fixed_view(camera: Camera, plan) -> dict:
 
 
 def _plan_meta(plan, view: dict, *, randomize: bool, crop_to_bin: bool) -> dict:
-    from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
-
     meta = {"randomized": bool(randomize), "factors": {**plan.factors, **view}, "bin_truth": plan.truth,
             "T_world_from_bin": plan.T_world_from_bin.round(9).tolist(),
             "bin_roi_xy": world_roi_xy(plan),
-            "semantic_classes": {"0": "none", "1": "floor", "2": "bin", "3": "workpiece",
-                                 str(SEMANTIC_NEIGHBOUR): "neighbour bin", str(SEMANTIC_CLUTTER): "clutter",
-                                 str(SEMANTIC_ROBOT): "robot"}}
+            "semantic_classes": {str(value): name for value, name in SEMANTIC_CLASSES.items()}}
     if plan.sensor is not None:
         meta["sensor"] = plan.sensor.to_json()
     if plan.surroundings:

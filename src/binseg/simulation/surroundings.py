@@ -12,9 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Semantic ids of the surroundings (scene.py holds 0 none, 1 floor, 2 bin, 3 workpiece).
-SEMANTIC_NEIGHBOUR, SEMANTIC_CLUTTER, SEMANTIC_ROBOT = 4, 5, 6
-SEMANTIC_FLOOR = 1
+from binseg.types import SEMANTIC_CLASSES
+
+_SEMANTIC_ID = {name: value for value, name in SEMANTIC_CLASSES.items()}
+SEMANTIC_FLOOR, SEMANTIC_NEIGHBOUR, SEMANTIC_CLUTTER, SEMANTIC_ROBOT = (
+    _SEMANTIC_ID[name] for name in ("floor", "neighbour bin", "clutter", "robot"))
 SUPPORTS = ("floor", "pallet", "table", "conveyor")
 #: Euro pallet: 1.2 x 0.8 m deck, 0.144 m high.
 PALLET_SIZE, PALLET_HEIGHT = (1.2, 0.8), 0.144

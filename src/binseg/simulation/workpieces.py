@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from binseg._checks import InputError
+from binseg.types import UNITS
 
 #: Density of steel, kg / m^3: every built-in part is sheet or bar steel.
 STEEL_DENSITY = 7850.0
 #: Sizes outside this range (largest side, metres) are taken as a units mistake.
 PLAUSIBLE_PART_SIZE = (0.003, 1.5)
-UNIT_SCALES = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
 
 
 @dataclass(frozen=True, eq=False)
@@ -372,9 +372,9 @@ def _load_mesh(path: Path, what: str):
 
 
 def _check_units(units: str) -> float:
-    if units not in UNIT_SCALES:
-        raise InputError(f"units must be one of {', '.join(UNIT_SCALES)}, got {units!r}")
-    return UNIT_SCALES[units]
+    if units not in UNITS:
+        raise InputError(f"units must be one of {', '.join(UNITS)}, got {units!r}")
+    return UNITS[units]
 
 
 def load_workpiece(path: str | Path, *, units: str = "mm", density: float = STEEL_DENSITY) -> Workpiece:
@@ -399,7 +399,7 @@ def load_workpiece(path: str | Path, *, units: str = "mm", density: float = STEE
 
 
 def _units_hint(raw_size: float, low: float, high: float) -> str:
-    fits = [name for name, scale in UNIT_SCALES.items() if low <= raw_size * scale <= high]
+    fits = [name for name, scale in UNITS.items() if low <= raw_size * scale <= high]
     return f"; try --units {' or '.join(fits)}" if fits else ""
 
 
