@@ -4,6 +4,8 @@ resume, bad input, CLI. Small bins, few parts, 32-96 pixel images."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,6 +204,46 @@ def test_resume_redoes_only_incomplete_scans(tmp_path):
     assert kept.stat().st_mtime_ns == stamp
 
 
+def _plant_temp(folder, target_name):
+    from binseg.io.atomic import _create_temp
+
+    descriptor, temp = _create_temp(folder, target_name)  # the very names a killed atomic write leaves
+    os.write(descriptor, b"half a file")
+    os.close(descriptor)
+    return Path(temp)
+
+
+def test_resume_removes_stale_temp_files_of_this_dataset_only(tmp_path):
+    out = simulate_dataset(tmp_path / "d", **OPTIONS)
+    before = _files(out)
+    scan0, scan1 = layout.scan_dir(out, 0), layout.scan_dir(out, 1)
+    stale = [_plant_temp(scan0, "depth.png"), _plant_temp(scan1, "cloud.npz"), _plant_temp(out, "dataset.json")]
+    layout.scan_json_path(scan1).unlink()   # scan 1 killed mid-write: its temp file and no marker
+    keep = [scan0 / "notes.tmp", scan0 / ".depth.png.not-hex.tmp", out / "README.tmp", scan0 / ".depth.png.tmp"]
+    for path in keep:
+        path.write_text("a user's file")
+    outside = _plant_temp(tmp_path, "depth.png")   # beside the dataset, not in it
+    simulate_dataset(out, **OPTIONS)
+    assert not any(path.exists() for path in stale)
+    assert all(path.read_text() == "a user's file" for path in keep) and outside.exists()
+    assert {k: v for k, v in _files(out).items() if out / k not in keep} == before
+
+
+def test_temp_files_are_left_while_another_simulate_writes_into_the_folder(tmp_path):
+    fcntl = pytest.importorskip("fcntl")
+    out = simulate_dataset(tmp_path / "d", **OPTIONS)
+    live = _plant_temp(layout.scan_dir(out, 0), "depth.png")
+    descriptor = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_SH)   # as a running simulate (another shard) holds it
+        simulate_dataset(out, **OPTIONS)
+        assert live.exists()
+    finally:
+        os.close(descriptor)
+    simulate_dataset(out, **OPTIONS)
+    assert not live.exists()
+
+
 def test_shards_are_disjoint_and_merge_to_the_whole(tmp_path):
     whole = _files(simulate_dataset(tmp_path / "whole", **OPTIONS))
     merged = {}
@@ -244,6 +286,15 @@ def test_bad_cad_files_are_refused_clearly(tmp_path):
     with pytest.raises(InputError, match=r"read as 120 m across in m.*try --units .*mm"):
         load_workpiece(big, units="m")
     assert load_workpiece(big, units="mm").extents.max() == pytest.approx(0.12)
+
+
+def test_cad_units_scale_by_hand(tmp_path):
+    for units, side, metres in (("m", 0.1, 0.1), ("cm", 10, 0.1), ("mm", 100, 0.1), ("inch", 4, 0.1016)):
+        path = tmp_path / f"cube_{units}.stl"
+        trimesh.creation.box(extents=(side, side, side / 4)).export(path)
+        assert load_workpiece(path, units=units).extents.max() == pytest.approx(metres)
+    with pytest.raises(InputError, match="units must be one of m, cm, mm, inch, got 'furlong'"):
+        load_workpiece(tmp_path / "cube_mm.stl", units="furlong")
 
 
 def test_part_larger_than_bin_is_refused(tmp_path):
@@ -289,6 +340,69 @@ def test_output_folder_with_other_files_is_not_touched(tmp_path, capsys):
 
 
 # --- CLI ---------------------------------------------------------------------------------------------------
+
+_TINY = ["--scans", "1", "--bin", "euro_eighth", "--workpiece", "washer", "--parts", "1", "--resolution", "16",
+         "--no-pictures"]
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--scans-per-scene", "-2"], "scans per scene must be an integer in 1..1000, got -2"),
+    (["--scans-per-scene", "0"], "scans per scene must be an integer in 1..1000, got 0"),
+    (["--scans-per-scene", "1001"], "scans per scene must be"),
+    (["--scans", "0"], "number of scans must be an integer in 1..1000000, got 0"),
+    (["--scans", "-5"], "number of scans must be"),
+    (["--scans", "1000001"], "number of scans must be"),
+    (["--resolution", "3"], "resolution must be an integer number of pixels in 8..4096, got 3"),
+    (["--resolution", "5000"], "resolution must be"),
+    (["--parts", "-1"], "number of parts must be an integer in 0..1000, got -1"),
+    (["--parts", "100000"], "number of parts must be"),
+    (["--seed", "-1"], "seed must be a non-negative integer, got -1"),
+    (["--workers", "0"], "workers must be an integer in 1..1024, got 0"),
+    (["--workers", "-3"], "workers must be"),
+    (["--shard", "2/2"], "shard must be I/N with 0 <= I < N, got 2/2"),
+    (["--shard", "a/b"], "shard must be I/N with integers"),
+    (["--views-per-fill", "0"], "views per fill level must be an integer in 1..1000, got 0"),
+    (["--bin", "crate"], "unknown bin 'crate'"),
+    (["--workpiece", "sprocket"], "unknown workpiece 'sprocket'"),
+    (["--tilt-deg", "5"], "--tilt-deg fix factors of randomized scenes; add --randomize"),
+    (["--randomize", "--tilt-deg", "80"], "--tilt-deg must be a number in"),
+    (["--randomize", "--bin-style", "builtin", "--bin", "EMPTY_FOLDER"], "holds no mesh file"),
+])
+def test_every_bad_option_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, bad, message):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = tmp_path / "data"
+    argv = ["simulate", "--out", str(out), *_TINY, *[str(empty) if a == "EMPTY_FOLDER" else a for a in bad]]
+    # later occurrences of a flag win in argparse, so the bad value overrides _TINY's
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_a_corrected_rerun_is_not_refused(tmp_path, capsys):
+    out, empty = tmp_path / "data", tmp_path / "empty"
+    out.mkdir()
+    empty.mkdir()
+    assert main(["simulate", "--out", str(out), *_TINY, "--scans-per-scene", "-2"]) == 2
+    assert main(["simulate", "--out", str(out), *_TINY, "--randomize", "--bin", str(empty)]) == 2
+    assert list(out.iterdir()) == []
+    assert main(["simulate", "--out", str(out), *_TINY, "--scans-per-scene", "1"]) == 0
+    assert len(layout.list_scan_dirs(out)) == 1
+
+
+def test_camera_height_and_units_are_checked_before_writing(tmp_path):
+    for options, message in ((dict(camera_height=0.0), "camera height must be"),
+                             (dict(camera_height=float("nan")), "camera height must be"),
+                             (dict(units="furlong"), "units must be one of m, cm, mm, inch"),
+                             (dict(bin_units="yard"), "bin units must be one of"),
+                             (dict(num_scans=2.5), "number of scans must be"),
+                             (dict(num_scans=True), "number of scans must be")):
+        with pytest.raises(InputError, match=message):
+            simulate_dataset(tmp_path / "d", **{**OPTIONS, **options})
+    assert not (tmp_path / "d").exists()
+
+
 
 def test_cli_list_simulate_and_preview(tmp_path, capsys):
     assert main(["simulate", "--list"]) == 0

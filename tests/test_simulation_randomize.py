@@ -23,7 +23,7 @@ from binseg.simulation.randomize import FACTORS, SCENE_FACTORS, check_factors, d
 from binseg.simulation.sensor import SENSORS, aimed_camera, sensor_intrinsics  # noqa: E402
 from binseg.simulation.truth import read_bin_truth  # noqa: E402
 from binseg.simulation.workpieces import builtin_workpiece  # noqa: E402
-from binseg.types import BACKGROUND, IGNORE, WORKPIECE  # noqa: E402
+from binseg.types import BACKGROUND, IGNORE, SEMANTIC_CLASSES, WORKPIECE  # noqa: E402
 
 TINY = dict(workpiece="washer", num_parts=3, resolution=40, scans_per_scene=2, views_per_fill=2, randomize=True)
 #: A soft, damaged-looking drafted tote on a table: every outline feature at once.
@@ -191,7 +191,8 @@ def test_labels_are_exact_in_a_cluttered_randomized_scene():
         valid = np.isfinite(scan.points).all(axis=-1)
         assert ((scan.labels == WORKPIECE) == ((scan.semantic == 3) & valid)).all()
         assert (scan.labels[valid & (scan.semantic != 3)] == BACKGROUND).all() and (scan.labels[~valid] == IGNORE).all()
-        assert {1, 2, 3} <= set(np.unique(scan.semantic))
+        assert {1, 2, 3} <= set(np.unique(scan.semantic)) <= set(SEMANTIC_CLASSES)
+        assert scan.meta["semantic_classes"] == {str(value): name for value, name in SEMANTIC_CLASSES.items()}
         for record in scan.meta["parts"]:
             pose = np.asarray(record["T_world_from_part"])
             pixels = scan.instances == record["instance"]
@@ -200,6 +201,8 @@ def test_labels_are_exact_in_a_cluttered_randomized_scene():
         inside = shapely_geometry.Polygon(read_bin_truth(scan)["inner_rim_polygon_xy"])
         for record in scan.meta["parts"]:
             assert inside.contains(shapely_geometry.Point(np.asarray(record["T_world_from_part"])[:2, 3]))
+    seen = {SEMANTIC_CLASSES[value] for scan in scans for value in np.unique(scan.semantic)}
+    assert {"neighbour bin", "clutter", "robot"} <= seen          # the surroundings carry the table's ids
 
 
 # --- sensors and cameras -------------------------------------------------------------------------------------
@@ -278,3 +281,20 @@ def test_cli_randomize_fixes_factors_and_preview_shows_them(tmp_path, capsys):
     assert main(["simulate", "--out", str(no_bin), "--scans", "1", "--randomize", "--no-bin", "--workpiece", "washer",
                  "--parts", "2", "--resolution", "24", "--scans-per-scene", "1", "--no-pictures"]) == 0
     assert read_bin_truth(layout.scan_dir(no_bin, 0))["kind"] == "flat_surface"
+
+
+def test_randomize_defaults_to_8_scans_per_scene(tmp_path):
+    out = tmp_path / "data"
+    assert main(["simulate", "--out", str(out), "--scans", "9", "--randomize", "--workpiece", "washer", "--parts", "1",
+                 "--resolution", "16", "--no-pictures"]) == 0
+    assert layout.read_dataset_info(out)["simulation"]["scans_per_scene"] == 8
+    last_of_first, first_of_second = (layout.read_scan(layout.scan_dir(out, i)).meta for i in (7, 8))
+    assert (last_of_first["scene"], last_of_first["scan_in_scene"]) == (0, 7)
+    assert (first_of_second["scene"], first_of_second["scan_in_scene"]) == (1, 0)
+    # without --randomize the default stays 4; an explicit value wins in both
+    assert main(["simulate", "--out", str(tmp_path / "fixed"), "--scans", "1", "--bin", "euro_eighth", "--workpiece",
+                 "washer", "--parts", "1", "--resolution", "16", "--no-pictures"]) == 0
+    assert layout.read_dataset_info(tmp_path / "fixed")["simulation"]["scans_per_scene"] == 4
+    assert main(["simulate", "--out", str(tmp_path / "three"), "--scans", "1", "--randomize", "--workpiece", "washer",
+                 "--parts", "1", "--resolution", "16", "--no-pictures", "--scans-per-scene", "3"]) == 0
+    assert layout.read_dataset_info(tmp_path / "three")["simulation"]["scans_per_scene"] == 3

@@ -7,8 +7,13 @@ takes the scenes with s % N == I) produces the same files, and shards merge by c
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import re
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,12 +21,17 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io import layout
-from binseg.simulation.scene import SCANS_PER_SCENE, simulate_scene
+from binseg.simulation.bins import resolve_bin
+from binseg.simulation.scene import (RANDOMIZED_SCANS_PER_SCENE, SCANS_PER_SCENE, _is_int_in, check_part_fits,
+                                    check_scene_options, simulate_scene)
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION
 
 log = logging.getLogger(__name__)
 
 DATASET_KIND = "binseg-simulation"
+#: Scan ids are zero-padded to 6 digits (io/layout.py), so a dataset holds at most a million scans.
+MAX_SCANS = 1_000_000
+MAX_WORKERS = 1024
 
 
 def parse_shard(text: str | tuple | None) -> tuple[int, int] | None:
@@ -114,9 +124,29 @@ def _run_job(job: _Job) -> int:
     return written
 
 
+def _check_randomized_scene(bin, bin_units, factors: dict, part_model, seed: int) -> None:
+    """Plan scene 0 (no physics, no rendering) so that a bin, bin folder or factor combination that cannot
+    make a scene is refused before anything is written; each mesh of a bin folder is read once."""
+    from binseg.simulation.randomize import MESH_SUFFIXES, _mesh_files, load_mesh_bin, plan_scene
+    from binseg.simulation.workpieces import Workpiece
+
+    if bin is not None:
+        path = Path(str(bin))
+        if path.is_dir():
+            for mesh in _mesh_files(path):
+                load_mesh_bin(mesh, bin_units or "auto")
+        elif path.suffix.lower() in MESH_SUFFIXES:
+            load_mesh_bin(path, bin_units or "auto")
+        else:
+            resolve_bin(str(bin))
+    plan = plan_scene(seed=scene_seed(seed, 0), fixed=factors, bin=bin, bin_units=bin_units or "auto")
+    if isinstance(part_model, Workpiece):
+        check_part_fits(plan.bin, part_model)
+
+
 def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None, workpiece: str = "plate_holes",
                      noise: str | None = None, seed: int = 0, resolution: int = RESOLUTION,
-                     scans_per_scene: int = SCANS_PER_SCENE, num_parts: int | None = None, units: str = "mm",
+                     scans_per_scene: int | None = None, num_parts: int | None = None, units: str = "mm",
                      bin_units: str | None = None, camera_height: float = CAMERA_HEIGHT, workers: int = 1,
                      shard: str | tuple | None = None, pictures: bool = True, progress: bool = True,
                      randomize: bool = False, factors: dict | None = None, views_per_fill: int = 1,
@@ -127,33 +157,33 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
     bin, workpiece : names or mesh files (see simulate_scene; with randomize, bin may be a folder of
     meshes or None for procedural bins); noise : "ideal", "phoxi", ... (None: phoxi, or each sensor's own).
     workers : local processes. shard : "I/N" to write only this machine's part of the dataset.
-    pictures : also write depth.png and labels.png per scan.
+    scans_per_scene : None: SCANS_PER_SCENE (4), or with randomize RANDOMIZED_SCANS_PER_SCENE (8), since a
+        randomized scene's physics is shared by all its scans. pictures : also write depth.png and labels.png.
     randomize, factors, views_per_fill, crop_to_bin : see simulate_scene.
     """
-    from binseg.simulation.bins import resolve_bin
     from binseg.simulation.noise import resolve_noise
-    from binseg.simulation.scene import check_part_fits
     from binseg.simulation.workpieces import Workpiece, resolve_workpiece
 
     out = Path(out)
-    if isinstance(num_scans, bool) or int(num_scans) != num_scans or num_scans < 1:
-        raise InputError(f"number of scans must be a positive integer, got {num_scans!r}")
-    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
-        raise InputError(f"workers must be a positive integer, got {workers!r}")
+    if scans_per_scene is None:
+        scans_per_scene = RANDOMIZED_SCANS_PER_SCENE if randomize else SCANS_PER_SCENE
+    # Every option is checked, and every name and file resolved, before the first file is written: a refused
+    # run leaves the folder as it was, so the corrected rerun is not refused as "other settings".
+    if not _is_int_in(num_scans, 1, MAX_SCANS):
+        raise InputError(f"number of scans must be an integer in 1..{MAX_SCANS}, got {num_scans!r}")
+    if not _is_int_in(workers, 1, MAX_WORKERS):
+        raise InputError(f"workers must be an integer in 1..{MAX_WORKERS}, got {workers!r}")
+    check_scene_options(resolution=resolution, scans_per_scene=scans_per_scene, views_per_fill=views_per_fill,
+                        num_parts=num_parts, seed=seed, camera_height=camera_height, units=units,
+                        bin_units=bin_units)
+    num_scans, scans_per_scene = int(num_scans), int(scans_per_scene)
     shard = parse_shard(shard)
-    # Resolve every name and file here, once, so bad input fails before any work or any file is written.
     part_model = resolve_workpiece(workpiece, units=units)
     if randomize:
         from binseg.simulation.randomize import check_factors
 
         factors = check_factors(factors)
-        if bin is not None and not Path(str(bin)).is_dir():
-            from binseg.simulation.randomize import MESH_SUFFIXES, load_mesh_bin
-
-            if Path(str(bin)).suffix.lower() in MESH_SUFFIXES:
-                load_mesh_bin(Path(str(bin)), bin_units or "auto")
-            else:
-                resolve_bin(str(bin))
+        _check_randomized_scene(bin, bin_units, factors, part_model, seed)
         noise_record = None if noise is None else resolve_noise(noise).to_json()
     else:
         if factors:
@@ -162,29 +192,82 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
         noise_record = resolve_noise("phoxi" if noise is None else noise).to_json()
         if isinstance(part_model, Workpiece):
             check_part_fits(bin_model, part_model)
-    if isinstance(views_per_fill, bool) or int(views_per_fill) != views_per_fill or views_per_fill < 1:
-        raise InputError(f"views per fill level must be a positive integer, got {views_per_fill!r}")
     settings = {"bin": None if bin is None else str(bin), "workpiece": str(workpiece), "noise": noise_record,
                 "seed": int(seed), "resolution": int(resolution), "scans_per_scene": int(scans_per_scene),
                 "num_parts": None if num_parts is None else int(num_parts), "units": units, "bin_units": bin_units,
                 "camera_height": float(camera_height), "randomize": bool(randomize), "factors": dict(factors or {}),
                 "views_per_fill": int(views_per_fill), "crop_to_bin": bool(crop_to_bin)}
     _check_output_folder(out, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    with _lock_and_clean(out):
+        _simulate_into(out, settings, num_scans=num_scans, scans_per_scene=scans_per_scene, shard=shard,
+                       workers=int(workers), progress=progress,
+                       options={"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed),
+                                "resolution": int(resolution), "scans_per_scene": scans_per_scene,
+                                "num_parts": num_parts, "units": units, "bin_units": bin_units,
+                                "camera_height": float(camera_height), "pictures": pictures,
+                                "randomize": bool(randomize), "factors": dict(factors or {}),
+                                "views_per_fill": int(views_per_fill), "crop_to_bin": bool(crop_to_bin)})
+    return out
+
+
+#: binseg.io.atomic's temp names: ".<target name>.<12 hex digits>.tmp" beside the target.
+_TEMP_NAME = re.compile(r"\..+\.[0-9a-f]{12}\.tmp")
+
+
+def _remove_stale_temp_files(out: Path) -> None:
+    """Delete temp files that a killed run left in this dataset (only binseg's temp names, only in the
+    dataset folder and its scan folders; symlinks are never followed)."""
+    folders = [out, layout.scans_root(out)]
+    if layout.scans_root(out).is_dir() and not layout.scans_root(out).is_symlink():
+        folders += [p for p in layout.scans_root(out).iterdir() if p.is_dir() and not p.is_symlink()]
+    removed = 0
+    for folder in folders:
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if _TEMP_NAME.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+                path.unlink(missing_ok=True)
+                removed += 1
+    if removed:
+        log.info("removed %d temp file%s left by an interrupted run", removed, "" if removed == 1 else "s")
+
+
+@contextlib.contextmanager
+def _lock_and_clean(out: Path):
+    """Hold a shared lock on the dataset folder while writing into it; remove stale temp files first.
+
+    A temp file is stale only when no other process writes into the folder (shards may share one), so the
+    cleanup runs under the exclusive lock, and is skipped while another simulate holds the folder. Without
+    flock (Windows) there is no other run to ask, and the cleanup always runs."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        _remove_stale_temp_files(out)
+        yield
+        return
+    descriptor = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _remove_stale_temp_files(out)
+        except BlockingIOError:
+            log.info("another simulate is writing into %s: its temp files are left alone", out)
+        # Shared from here on: other shards may join, and none of them may clean up under this run.
+        fcntl.flock(descriptor, fcntl.LOCK_SH)
+        yield
+    finally:
+        os.close(descriptor)
+
+
+def _simulate_into(out: Path, settings: dict, *, num_scans: int, scans_per_scene: int, shard, workers: int,
+                   progress: bool, options: dict) -> None:
     from binseg import __version__
 
-    from binseg.simulation.surroundings import SEMANTIC_CLUTTER, SEMANTIC_NEIGHBOUR, SEMANTIC_ROBOT
-
-    semantic = {**{str(k): v for k, v in layout.SEMANTIC_CLASSES.items()}, str(SEMANTIC_NEIGHBOUR): "neighbour bin",
-                str(SEMANTIC_CLUTTER): "clutter", str(SEMANTIC_ROBOT): "robot"}
+    # write_dataset_info adds the semantic classes (types.SEMANTIC_CLASSES), as for every dataset.
     layout.write_dataset_info(out, {"name": out.name, "source": "sim", "kind": DATASET_KIND,
                                     "simulation": settings, "binseg_version": __version__,
-                                    "semantic_classes": semantic,
                                     "scan_ids": "scene s holds scans s*scans_per_scene ... (s+1)*scans_per_scene-1"})
-    options = {"bin": bin, "workpiece": workpiece, "noise": noise, "seed": int(seed), "resolution": int(resolution),
-               "scans_per_scene": int(scans_per_scene), "num_parts": num_parts, "units": units,
-               "bin_units": bin_units, "camera_height": float(camera_height), "pictures": pictures,
-               "randomize": bool(randomize), "factors": dict(factors or {}), "views_per_fill": int(views_per_fill),
-               "crop_to_bin": bool(crop_to_bin)}
     jobs = []
     for scene in range(math.ceil(num_scans / scans_per_scene)):
         if shard is not None and scene % shard[1] != shard[0]:
@@ -196,8 +279,7 @@ def simulate_dataset(out: str | Path, *, num_scans: int, bin: str | None = None,
     total = sum(sum(not layout.is_scan_complete(out, i) for i in job.scan_ids) for job in jobs)
     log.info("simulating %d scans in %d scenes (%s)", total, len(jobs),
              "nothing to do" if not jobs else f"{workers} worker{'s' if workers > 1 else ''}")
-    _run_jobs(jobs, total, workers=int(workers), progress=progress)
-    return out
+    _run_jobs(jobs, total, workers=workers, progress=progress)
 
 
 def _run_jobs(jobs: list[_Job], total: int, *, workers: int, progress: bool) -> None:
@@ -213,14 +295,60 @@ def _run_jobs(jobs: list[_Job], total: int, *, workers: int, progress: bool) -> 
 
         # spawn, not fork: Open3D and pybullet keep threads and state that a forked child must not inherit.
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker,
+                                 initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_run_job, job) for job in jobs]
             for future in as_completed(futures):
                 bar.update(future.result())
 
 
-def _init_worker() -> None:
-    import os
-
+def _init_worker(parent_pid: int) -> None:
     # One thread per worker process: the workers are the parallelism.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    _die_with_parent(parent_pid)
+
+
+#: prctl option from <linux/prctl.h>: deliver a signal to this process when its parent dies.
+_PR_SET_PDEATHSIG = 1
+#: Seconds between the watchdog's looks at the parent.
+_PARENT_POLL_S = 0.5
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when the simulate process that started it dies, even by kill -9 (which runs no
+    cleanup in the parent): a worker left alone would go on simulating and writing into the dataset.
+
+    Linux: the kernel sends SIGKILL at the parent's death (prctl PR_SET_PDEATHSIG). Everywhere, a daemon
+    thread also watches the parent pid, as a fallback where prctl is missing or the signal was lost."""
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # pragma: no cover - no usable libc; the watchdog remains
+            pass
+    # The parent may have died before prctl took effect: then this process was already adopted.
+    if not _is_parent_alive(parent_pid):
+        os._exit(1)
+
+    def watch() -> None:
+        while _is_parent_alive(parent_pid):
+            time.sleep(_PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="binseg-parent-watchdog", daemon=True).start()
+
+
+def _is_parent_alive(parent_pid: int) -> bool:
+    if os.name == "posix":
+        # An orphan is adopted by init or a subreaper, so a changed parent pid means the parent died.
+        return os.getppid() == parent_pid
+    try:  # pragma: no cover - Windows: the parent pid never changes, ask whether the process exists
+        import psutil
+    except ImportError:  # pragma: no cover
+        return True
+    return psutil.pid_exists(parent_pid)  # pragma: no cover
