@@ -1,0 +1,365 @@
+"""Pose estimation, stage 1: a scan (+ optional workpiece mask) and a PartModel -> Detections (T_world_from_part).
+
+Hypotheses come from one of two sources:
+- "clusters" (with a workpiece mask: the integrated pipeline): the masked points are split into smooth
+  connected regions; each region seeds poses that put the model's principal axes on the region's, turned
+  about its normal. This is what makes flat parts work: point-pair voting on a plane crowds a few hash
+  buckets (OpenCV's PPF trains and matches in tens of seconds per plate and is coarse).
+- "ppf" (whole cloud, the paper's baseline): OpenCV contrib's point-pair-feature detector (Drost et al.).
+Every hypothesis is refined by Open3D's point-to-plane ICP on the model points that face the sensor, then
+checked against the scan's height map (visible-surface agreement), and duplicates are suppressed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.pose.model import PartModel
+from binseg.types import Grid, finite_rows
+
+log = logging.getLogger(__name__)
+
+#: Direction from the scene towards the sensor, world frame (binseg clouds are z up, sensor above).
+VIEW_DIRECTION = (0.0, 0.0, 1.0)
+METHODS = ("auto", "clusters", "ppf")
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One found part.
+
+    T_world_from_part : (4, 4) float64 — the CAD file's frame in the scan's frame, metres.
+    score : fraction of the posed model's visible cells that the scan confirms (0..1).
+    conflict : fraction of its visible cells where the scan sees *through* the model (free space).
+    rmse : ICP inlier RMS distance, metres. source : "clusters" or "ppf".
+    """
+
+    T_world_from_part: np.ndarray
+    score: float
+    conflict: float
+    rmse: float
+    num_support: int
+    source: str
+
+    def to_json(self) -> dict:
+        return {"T_world_from_part": self.T_world_from_part.round(9).tolist(), "score": round(self.score, 4),
+                "conflict": round(self.conflict, 4), "rmse_mm": round(self.rmse * 1000, 3),
+                "num_support_cells": self.num_support, "source": self.source}
+
+
+@dataclass(frozen=True, eq=False)
+class PoseResult:
+    detections: list
+    timings_ms: dict = field(default_factory=dict)
+    num_hypotheses: int = 0
+
+
+def _to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return cloud
+
+
+def scene_with_normals(points: np.ndarray, *, voxel: float, normal_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-downsample a cloud and estimate normals facing the sensor.
+
+    points : (N, 3) float — metres, world frame, finite. Returns points (K, 3) and unit normals (K, 3), float64.
+    """
+    import open3d as o3d
+
+    cloud = _to_o3d(points).voxel_down_sample(voxel)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    normals = np.asarray(cloud.normals)
+    normals = np.where((normals @ np.asarray(VIEW_DIRECTION))[:, None] < 0, -normals, normals)
+    return np.asarray(cloud.points), normals
+
+
+def cluster_points(points: np.ndarray, normals: np.ndarray, *, radius: float, max_angle_deg: float = 30.0,
+                   min_points: int = 20) -> np.ndarray:
+    """Smooth connected regions: points closer than radius whose normals differ by less than max_angle_deg.
+
+    Returns (K,) int64 region ids, largest region 0; -1 for points in regions smaller than min_points.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    smooth = np.einsum("ij,ij->i", normals[pairs[:, 0]], normals[pairs[:, 1]]) > np.cos(np.radians(max_angle_deg))
+    pairs = pairs[smooth]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
+    _, component = connected_components(graph, directed=False)
+    sizes = np.bincount(component)
+    order = np.argsort(-sizes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    labels = rank[component].astype(np.int64)
+    labels[sizes[component] < min_points] = -1
+    return labels
+
+
+def _principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    centre = points.mean(axis=0)
+    _, _, axes = np.linalg.svd(points - centre, full_matrices=False)
+    if np.linalg.det(axes) < 0:
+        axes[2] = -axes[2]
+    return centre, axes
+
+
+def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(axis) / np.linalg.norm(axis) * angle).as_matrix()
+
+
+def cluster_hypotheses(model_axes: np.ndarray, model_centre: np.ndarray, points: np.ndarray, *,
+                       num_turns: int) -> list[np.ndarray]:
+    """Poses putting the model's principal axes on a region's (both ways up), turned about the region's normal
+    by num_turns equal steps, the model centre on the region's centroid. (4, 4) float64 each."""
+    centre, axes = _principal_axes(points)
+    poses = []
+    for flip in (np.diag([1.0, 1.0, 1.0]), np.diag([-1.0, 1.0, -1.0])):
+        base = axes.T @ flip @ model_axes                     # model axis i -> region axis i
+        for turn in range(num_turns):
+            rotation = _rotation_about(axes[2], 2 * np.pi * turn / num_turns) @ base
+            pose = np.eye(4)
+            pose[:3, :3] = rotation
+            pose[:3, 3] = centre - rotation @ model_centre
+            poses.append(pose)
+    return poses
+
+
+def _facing_sensor(model: PartModel, pose: np.ndarray) -> np.ndarray:
+    return (model.normals @ pose[:3, :3].T) @ np.asarray(VIEW_DIRECTION) > 0.1
+
+
+def refine_pose(model: PartModel, pose: np.ndarray, target, *, distances: tuple[float, ...],
+                max_iterations: int = 20, point_to_point_last: bool = True) -> tuple[np.ndarray, float, float]:
+    """Open3D ICP in stages of shrinking correspondence distance, each on the model points that face the
+    sensor in the current pose (hidden faces would pull a thin plate halfway to its back). Point-to-plane
+    first (fast convergence); the last stage point-to-point, because on a flat part point-to-plane lets the
+    model slide in the plane of its face.
+
+    target : open3d PointCloud with normals. Returns (pose (4, 4) float64, fitness, inlier rmse metres).
+    """
+    import open3d as o3d
+
+    registration = o3d.pipelines.registration
+    fitness, rmse = 0.0, np.inf
+    for index, distance in enumerate(distances):
+        visible = _facing_sensor(model, pose)
+        if visible.sum() < 10:
+            return pose, 0.0, np.inf
+        source = _to_o3d(model.points[visible])
+        is_last = index == len(distances) - 1
+        estimation = (registration.TransformationEstimationPointToPoint() if is_last and point_to_point_last
+                      else registration.TransformationEstimationPointToPlane())
+        result = registration.registration_icp(
+            source, target, distance, pose, estimation,
+            registration.ICPConvergenceCriteria(max_iteration=max_iterations))
+        pose, fitness, rmse = np.asarray(result.transformation), result.fitness, result.inlier_rmse
+    return pose, float(fitness), float(rmse)
+
+
+@dataclass(frozen=True, eq=False)
+class _HeightMap:
+    grid: Grid
+    height: np.ndarray            # (rows * cols,) float32, NaN = no return
+
+
+def _scan_height_map(points: np.ndarray, pixel_size: float) -> _HeightMap:
+    from binseg.projection import cloud_to_depth
+
+    low = points[:, :2].min(axis=0)
+    shape = tuple((np.ceil((points[:, :2].max(axis=0) - low) / pixel_size) + 1).astype(int))[::-1]
+    grid = Grid(origin_xy=tuple(low), pixel_size=pixel_size, shape=shape)
+    return _HeightMap(grid, cloud_to_depth(points.astype(np.float32), grid).depth.reshape(-1))
+
+
+def surface_agreement(model: PartModel, pose: np.ndarray, scan: _HeightMap, *, tolerance: float):
+    """Compare the posed model's top surface (per height-map cell, its highest sample) with the scan.
+
+    Returns (support cells (K,) int64, score = support / visible cells with a return, conflict = fraction
+    of those where the scan lies below the model by more than tolerance: it sees through the part).
+    """
+    posed = model.points @ pose[:3, :3].T + pose[:3, 3]
+    cells = scan.grid.cells_of(posed)
+    inside = cells >= 0
+    if inside.sum() < 0.5 * len(cells):
+        return np.zeros(0, np.int64), 0.0, 1.0
+    cells, z = cells[inside], posed[inside, 2]
+    order = np.lexsort((-z, cells))
+    first = np.r_[True, cells[order][1:] != cells[order][:-1]]
+    top_cells, top_z = cells[order][first], z[order][first]
+    scan_z = scan.height[top_cells]
+    has_return = np.isfinite(scan_z)
+    if has_return.sum() == 0:
+        return np.zeros(0, np.int64), 0.0, 1.0
+    difference = scan_z[has_return] - top_z[has_return]
+    support = np.abs(difference) <= tolerance
+    conflict = difference < -tolerance
+    return top_cells[has_return][support], float(support.mean()), float(conflict.mean())
+
+
+class PoseEstimator:
+    """A PartModel with its detector state (the PPF model is trained on first use and kept).
+
+    estimator = PoseEstimator(model)
+    result = estimator.detect(points, workpiece_mask=labels == 1)   # or without a mask: whole cloud
+    """
+
+    def __init__(self, model: PartModel, *, voxel: float | None = None, ppf_samples: int = 350,
+                 min_score: float = 0.5, max_conflict: float = 0.15, tolerance: float | None = None):
+        if not isinstance(model, PartModel):
+            raise TypeError(f"model must be a PartModel, got {type(model).__name__}; use load_part_model(path)")
+        self.model = model
+        diameter = model.diameter
+        self.diameter = diameter
+        #: Scene sampling: 2 mm for parts of 100-150 mm, finer for small ones.
+        self.voxel = float(voxel) if voxel else float(np.clip(diameter / 60, 0.001, 0.004))
+        self.tolerance = float(tolerance) if tolerance else max(2.0 * self.voxel, 0.004)
+        self.ppf_samples = int(ppf_samples)
+        self.min_score = float(min_score)
+        self.max_conflict = float(max_conflict)
+        centre, axes = _principal_axes(model.points.astype(np.float64))
+        self._model_centre, self._model_axes = centre, axes
+        self._ppf = None
+        self._ppf_train_ms = 0.0
+
+    # --- hypotheses ---------------------------------------------------------------------------------
+    def _ppf_detector(self):
+        if self._ppf is None:
+            import cv2
+
+            step = max(1, len(self.model.points) // self.ppf_samples)
+            samples = np.hstack([self.model.points[::step], self.model.normals[::step]]).astype(np.float32)
+            start = time.perf_counter()
+            detector = cv2.ppf_match_3d_PPF3DDetector(0.04, 0.05)
+            detector.trainModel(samples)
+            self._ppf_train_ms = (time.perf_counter() - start) * 1e3
+            self._ppf = detector
+        return self._ppf
+
+    def _ppf_hypotheses(self, points: np.ndarray, normals: np.ndarray, limit: int) -> list[np.ndarray]:
+        scene = np.hstack([points, normals]).astype(np.float32)
+        results = self._ppf_detector().match(scene, 1.0 / 10, 0.04)
+        return [np.asarray(result.pose, dtype=np.float64) for result in results[:limit]]
+
+    # --- the whole detection -------------------------------------------------------------------------
+    def detect(self, points: np.ndarray, *, workpiece_mask: np.ndarray | None = None, max_poses: int = 10,
+               method: str = "auto") -> PoseResult:
+        """Find up to max_poses parts.
+
+        points : (N, 3) or (H, W, 3) float — metres, world frame, z towards the sensor; NaN = no return.
+        workpiece_mask : same leading shape bool (a segmentation), or None to search the whole cloud.
+        method : "clusters" (needs the mask), "ppf", or "auto" (clusters with a mask, ppf without).
+        """
+        if method not in METHODS:
+            raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim not in (2, 3) or points.shape[-1] != 3:
+            raise InputError(f"points must have shape (N, 3) or (H, W, 3), got {points.shape}")
+        points = points.reshape(-1, 3)
+        if workpiece_mask is not None:
+            workpiece_mask = np.asarray(workpiece_mask, dtype=bool).reshape(-1)
+            if len(workpiece_mask) != len(points):
+                raise InputError(f"workpiece_mask must have one value per point ({len(points)}), got {len(workpiece_mask)}")
+        if isinstance(max_poses, bool) or int(max_poses) != max_poses or max_poses < 1:
+            raise InputError(f"max_poses must be a positive integer, got {max_poses!r}")
+        if method == "auto":
+            method = "ppf" if workpiece_mask is None else "clusters"
+        if method == "clusters" and workpiece_mask is None:
+            raise InputError("method 'clusters' needs a workpiece mask (a segmentation); use method 'ppf' without one")
+        valid = finite_rows(points)
+        timings = {}
+        start = time.perf_counter()
+        scan = _scan_height_map(points[valid], pixel_size=self.voxel) if valid.any() else None
+        search = valid if workpiece_mask is None else valid & workpiece_mask
+        if scan is None or search.sum() < 10:
+            return PoseResult([], {"total": (time.perf_counter() - start) * 1e3})
+        scene_points, scene_normals = scene_with_normals(points[search], voxel=self.voxel,
+                                                         normal_radius=2.5 * self.voxel)
+        target = _to_o3d(scene_points, scene_normals)
+        timings["prepare"] = (time.perf_counter() - start) * 1e3
+        step = time.perf_counter()
+        if method == "ppf":
+            self._ppf_detector()
+            step = time.perf_counter()
+            hypotheses = [(pose, None) for pose in self._ppf_hypotheses(scene_points, scene_normals, 4 * max_poses)]
+            timings["ppf_train_once"] = self._ppf_train_ms
+        else:
+            hypotheses = self._cluster_hypotheses(scene_points, scene_normals, max_poses)
+        timings["hypotheses"] = (time.perf_counter() - step) * 1e3
+        step = time.perf_counter()
+        candidates = self._verify(hypotheses, target, scan, method)
+        detections = self._suppress(candidates, max_poses)
+        timings["refine_verify"] = (time.perf_counter() - step) * 1e3
+        timings["total"] = (time.perf_counter() - start) * 1e3 - timings.get("ppf_train_once", 0.0)
+        return PoseResult(detections, timings, num_hypotheses=len(hypotheses))
+
+    def _cluster_hypotheses(self, points, normals, max_poses):
+        expected = len(self.model.points) * self.voxel ** 2 / max(self.model_area_per_sample, 1e-12) / 2
+        labels = cluster_points(points, normals, radius=1.8 * self.voxel, min_points=max(20, int(0.1 * expected)))
+        hypotheses = []
+        for region in range(min(labels.max() + 1, 3 * max_poses)):
+            members = labels == region
+            for pose in cluster_hypotheses(self._model_axes, self._model_centre, points[members], num_turns=4):
+                hypotheses.append((pose, members))
+        return hypotheses
+
+    @property
+    def model_area_per_sample(self) -> float:
+        corners = self.model.vertices[self.model.faces]
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum()
+        return float(area) / len(self.model.points)
+
+    def _verify(self, hypotheses, target, scan, source):
+        """Coarse ICP on every hypothesis of a group (one region, or all PPF poses), full ICP on the best
+        few of each group, then the scan check."""
+        candidates = []
+        groups = {}
+        for pose, members in hypotheses:
+            groups.setdefault(None if members is None else id(members), (members, []))[1].append(pose)
+        for members, poses in groups.values():
+            local = target if members is None else _to_o3d(np.asarray(target.points)[members],
+                                                           np.asarray(target.normals)[members])
+            coarse = [refine_pose(self.model, pose, local, distances=(4 * self.voxel,), point_to_point_last=False)
+                      for pose in poses]
+            keep = len(poses) if members is None else 2
+            best = sorted(range(len(poses)), key=lambda k: (-coarse[k][1], coarse[k][2]))[:keep]
+            for k in best:
+                refined, fitness, rmse = refine_pose(self.model, coarse[k][0], local,
+                                                     distances=(2 * self.voxel, 1.5 * self.voxel, self.voxel))
+                if fitness == 0.0:
+                    continue
+                candidates.extend(self._check(refined, rmse, scan, source))
+        return candidates
+
+    def _check(self, refined, rmse, scan, source):
+        support, score, conflict = surface_agreement(self.model, refined, scan, tolerance=self.tolerance)
+        if score >= self.min_score and conflict <= self.max_conflict:
+            return [(Detection(refined, score, conflict, rmse, len(support), source), support)]
+        return []
+
+    def _suppress(self, candidates, max_poses):
+        """Greedy non-maximum suppression: best first (most confirmed cells, then score); a candidate whose
+        confirmed cells are mostly claimed by a better one explains the same surface and is dropped."""
+        claimed = set()
+        kept = []
+        for candidate, support in sorted(candidates, key=lambda c: (-c[0].num_support * c[0].score, c[0].rmse)):
+            fresh = [cell for cell in support.tolist() if cell not in claimed]
+            if len(fresh) < 0.7 * len(support):
+                continue
+            claimed.update(support.tolist())
+            kept.append(candidate)
+            if len(kept) == max_poses:
+                break
+        return kept
