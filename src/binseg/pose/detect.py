@@ -137,28 +137,28 @@ def cluster_hypotheses(model_axes: np.ndarray, model_centre: np.ndarray, points:
     return poses
 
 
-def _facing_sensor(model: PartModel, pose: np.ndarray) -> np.ndarray:
-    return (model.normals @ pose[:3, :3].T) @ np.asarray(VIEW_DIRECTION) > 0.1
+def _facing_sensor(normals: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    return (normals @ pose[:3, :3].T) @ np.asarray(VIEW_DIRECTION) > 0.1
 
 
-def refine_pose(model: PartModel, pose: np.ndarray, target, *, distances: tuple[float, ...],
+def refine_pose(model_points: np.ndarray, model_normals: np.ndarray, pose: np.ndarray, target, *, distances: tuple[float, ...],
                 max_iterations: int = 20, point_to_point_last: bool = True) -> tuple[np.ndarray, float, float]:
     """Open3D ICP in stages of shrinking correspondence distance, each on the model points that face the
     sensor in the current pose (hidden faces would pull a thin plate halfway to its back). Point-to-plane
     first (fast convergence); the last stage point-to-point, because on a flat part point-to-plane lets the
     model slide in the plane of its face.
 
-    target : open3d PointCloud with normals. Returns (pose (4, 4) float64, fitness, inlier rmse metres).
+    model_points, model_normals : (M, 3) — part frame, metres. target : open3d PointCloud with normals. Returns (pose (4, 4) float64, fitness, inlier rmse metres).
     """
     import open3d as o3d
 
     registration = o3d.pipelines.registration
     fitness, rmse = 0.0, np.inf
     for index, distance in enumerate(distances):
-        visible = _facing_sensor(model, pose)
+        visible = _facing_sensor(model_normals, pose)
         if visible.sum() < 10:
             return pose, 0.0, np.inf
-        source = _to_o3d(model.points[visible])
+        source = _to_o3d(model_points[visible])
         is_last = index == len(distances) - 1
         estimation = (registration.TransformationEstimationPointToPoint() if is_last and point_to_point_last
                       else registration.TransformationEstimationPointToPlane())
@@ -184,29 +184,49 @@ def _scan_height_map(points: np.ndarray, pixel_size: float) -> _HeightMap:
     return _HeightMap(grid, cloud_to_depth(points.astype(np.float32), grid).depth.reshape(-1))
 
 
-def surface_agreement(model: PartModel, pose: np.ndarray, scan: _HeightMap, *, tolerance: float):
+def surface_agreement(model: PartModel, pose: np.ndarray, scan: _HeightMap, *, tolerance: float,
+                      edge_tolerance: float):
     """Compare the posed model's top surface (per height-map cell, its highest sample) with the scan.
 
-    Returns (support cells (K,) int64, score = support / visible cells with a return, conflict = fraction
-    of those where the scan lies below the model by more than tolerance: it sees through the part).
+    Returns (support cells (K,) int64; score = support / visible cells with a return; conflict = fraction of
+    those where the scan lies below the model by more than tolerance: it sees through the part; continuation
+    = fraction of the cells in a 2-cell ring around the part's outline (and in its holes) where the scan
+    continues at the part's top height within edge_tolerance: no edge there, e.g. a plate fitted into the
+    bin floor).
     """
+    from scipy import ndimage
+
+    nothing = (np.zeros(0, np.int64), 0.0, 1.0, 1.0)
     posed = model.points @ pose[:3, :3].T + pose[:3, 3]
     cells = scan.grid.cells_of(posed)
     inside = cells >= 0
     if inside.sum() < 0.5 * len(cells):
-        return np.zeros(0, np.int64), 0.0, 1.0
+        return nothing
     cells, z = cells[inside], posed[inside, 2]
-    order = np.lexsort((-z, cells))
-    first = np.r_[True, cells[order][1:] != cells[order][:-1]]
-    top_cells, top_z = cells[order][first], z[order][first]
+    top = np.full(scan.grid.num_cells, -np.inf)
+    np.maximum.at(top, cells, z)
+    top_cells = np.unique(cells)
+    top_z = top[top_cells]
     scan_z = scan.height[top_cells]
     has_return = np.isfinite(scan_z)
     if has_return.sum() == 0:
-        return np.zeros(0, np.int64), 0.0, 1.0
+        return nothing
     difference = scan_z[has_return] - top_z[has_return]
     support = np.abs(difference) <= tolerance
     conflict = difference < -tolerance
-    return top_cells[has_return][support], float(support.mean()), float(conflict.mean())
+    # The ring: a window around the footprint, model heights spread outward by a 5 x 5 max filter.
+    rows, cols = np.divmod(top_cells, scan.grid.shape[1])
+    r0, c0 = max(rows.min() - 2, 0), max(cols.min() - 2, 0)
+    r1, c1 = min(rows.max() + 3, scan.grid.shape[0]), min(cols.max() + 3, scan.grid.shape[1])
+    window = top.reshape(scan.grid.shape)[r0:r1, c0:c1]
+    footprint = np.isfinite(window)
+    spread = ndimage.maximum_filter(np.where(footprint, window, -np.inf), size=5)
+    ring = ~footprint & np.isfinite(spread)
+    ring_scan = scan.height.reshape(scan.grid.shape)[r0:r1, c0:c1][ring]
+    ring_model = spread[ring]
+    seen = np.isfinite(ring_scan)
+    continuation = float((np.abs(ring_scan[seen] - ring_model[seen]) <= edge_tolerance).mean()) if seen.any() else 0.0
+    return top_cells[has_return][support], float(support.mean()), float(conflict.mean()), continuation
 
 
 class PoseEstimator:
@@ -217,7 +237,8 @@ class PoseEstimator:
     """
 
     def __init__(self, model: PartModel, *, voxel: float | None = None, ppf_samples: int = 350,
-                 min_score: float = 0.5, max_conflict: float = 0.15, tolerance: float | None = None):
+                 min_score: float = 0.5, max_conflict: float = 0.15, max_continuation: float = 0.5,
+                 tolerance: float | None = None):
         if not isinstance(model, PartModel):
             raise TypeError(f"model must be a PartModel, got {type(model).__name__}; use load_part_model(path)")
         self.model = model
@@ -229,10 +250,16 @@ class PoseEstimator:
         self.ppf_samples = int(ppf_samples)
         self.min_score = float(min_score)
         self.max_conflict = float(max_conflict)
+        self.max_continuation = float(max_continuation)
+        #: An edge is a height step of at least half the sheet thickness.
+        self.edge_tolerance = max(0.5 * model.thickness, 0.0005)
         centre, axes = _principal_axes(model.points.astype(np.float64))
         self._model_centre, self._model_axes = centre, axes
         self._ppf = None
         self._ppf_train_ms = 0.0
+        # ICP needs far fewer samples than the scan check: about 800 (400 of them facing the sensor).
+        stride = max(1, len(model.points) // 800)
+        self._icp_model = (model.points[::stride].astype(np.float64), model.normals[::stride].astype(np.float64))
 
     # --- hypotheses ---------------------------------------------------------------------------------
     def _ppf_detector(self):
@@ -295,25 +322,52 @@ class PoseEstimator:
             step = time.perf_counter()
             hypotheses = [(pose, None) for pose in self._ppf_hypotheses(scene_points, scene_normals, 4 * max_poses)]
             timings["ppf_train_once"] = self._ppf_train_ms
+            timings["hypotheses"] = (time.perf_counter() - step) * 1e3
+            step = time.perf_counter()
+            candidates = self._verify(hypotheses, target, scan, method)
         else:
-            hypotheses = self._cluster_hypotheses(scene_points, scene_normals, max_poses)
-        timings["hypotheses"] = (time.perf_counter() - step) * 1e3
-        step = time.perf_counter()
-        candidates = self._verify(hypotheses, target, scan, method)
+            candidates, hypotheses = self._detect_in_regions(scene_points, scene_normals, scan, max_poses)
         detections = self._suppress(candidates, max_poses)
         timings["refine_verify"] = (time.perf_counter() - step) * 1e3
         timings["total"] = (time.perf_counter() - start) * 1e3 - timings.get("ppf_train_once", 0.0)
         return PoseResult(detections, timings, num_hypotheses=len(hypotheses))
 
-    def _cluster_hypotheses(self, points, normals, max_poses):
+    def _detect_in_regions(self, points, normals, scan, max_poses):
+        """Regions of the segmented points, largest first. Parts touching edge to edge at one height form one
+        region, so each region is searched until it is explained: the points within tolerance of a found
+        part are taken out and the largest smooth remainder is searched again."""
         expected = len(self.model.points) * self.voxel ** 2 / max(self.model_area_per_sample, 1e-12) / 2
-        labels = cluster_points(points, normals, radius=1.8 * self.voxel, min_points=max(20, int(0.1 * expected)))
-        hypotheses = []
+        min_points = max(20, int(0.1 * expected))
+        labels = cluster_points(points, normals, radius=1.5 * self.voxel, max_angle_deg=20.0, min_points=min_points)
+        candidates, hypotheses = [], []
         for region in range(min(labels.max() + 1, 3 * max_poses)):
             members = labels == region
-            for pose in cluster_hypotheses(self._model_axes, self._model_centre, points[members], num_turns=4):
-                hypotheses.append((pose, members))
-        return hypotheses
+            for _ in range(int(np.ceil(members.sum() / max(expected, 1.0))) + 1):
+                if members.sum() < min_points:
+                    break
+                poses = cluster_hypotheses(self._model_axes, self._model_centre, points[members], num_turns=4)
+                hypotheses.extend(poses)
+                found = self._verify([(pose, members) for pose in poses], None, scan, "clusters",
+                                     points=points, normals=normals)
+                if not found:
+                    break
+                best = max(found, key=lambda c: c[0].num_support * c[0].score)
+                candidates.append(best)
+                members = members & ~self._explained(best[0].T_world_from_part, points)
+                if members.sum() >= min_points:
+                    rest = cluster_points(points[members], normals[members], radius=1.5 * self.voxel,
+                                          max_angle_deg=20.0, min_points=min_points)
+                    keep = np.zeros_like(members)
+                    keep[np.flatnonzero(members)[rest == 0]] = True
+                    members = keep
+        return candidates, hypotheses
+
+    def _explained(self, pose, points):
+        from scipy.spatial import cKDTree
+
+        posed = self.model.points @ pose[:3, :3].T + pose[:3, 3]
+        distance, _ = cKDTree(posed).query(points, k=1, distance_upper_bound=self.tolerance)
+        return np.isfinite(distance)
 
     @property
     def model_area_per_sample(self) -> float:
@@ -321,22 +375,38 @@ class PoseEstimator:
         area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1).sum()
         return float(area) / len(self.model.points)
 
-    def _verify(self, hypotheses, target, scan, source):
+    def _verify(self, hypotheses, target, scan, source, *, points=None, normals=None):
         """Coarse ICP on every hypothesis of a group (one region, or all PPF poses), full ICP on the best
         few of each group, then the scan check."""
         candidates = []
         groups = {}
         for pose, members in hypotheses:
             groups.setdefault(None if members is None else id(members), (members, []))[1].append(pose)
+        if target is not None:
+            from scipy.spatial import cKDTree
+
+            scene_points, scene_normals = np.asarray(target.points), np.asarray(target.normals)
+            tree = cKDTree(scene_points)
         for members, poses in groups.values():
-            local = target if members is None else _to_o3d(np.asarray(target.points)[members],
-                                                           np.asarray(target.normals)[members])
-            coarse = [refine_pose(self.model, pose, local, distances=(4 * self.voxel,), point_to_point_last=False)
-                      for pose in poses]
-            keep = len(poses) if members is None else 2
+            keep = 2
+            if members is None:
+                # Each PPF pose is refined against the scene around it only (a KD tree per call on the whole
+                # scene would cost more than the ICP itself).
+                keep = len(poses)
+            coarse, locals_ = [], []
+            for pose in poses:
+                if members is None:
+                    centre = pose[:3, :3] @ self._model_centre + pose[:3, 3]
+                    near = tree.query_ball_point(centre, 0.6 * self.diameter)
+                    local = _to_o3d(scene_points[near], scene_normals[near])
+                else:
+                    local = locals_[0] if locals_ else _to_o3d(points[members], normals[members])
+                locals_.append(local)
+                coarse.append(refine_pose(*self._icp_model, pose, local, distances=(4 * self.voxel,),
+                                          point_to_point_last=False, max_iterations=10))
             best = sorted(range(len(poses)), key=lambda k: (-coarse[k][1], coarse[k][2]))[:keep]
             for k in best:
-                refined, fitness, rmse = refine_pose(self.model, coarse[k][0], local,
+                refined, fitness, rmse = refine_pose(*self._icp_model, coarse[k][0], locals_[k],
                                                      distances=(2 * self.voxel, 1.5 * self.voxel, self.voxel))
                 if fitness == 0.0:
                     continue
@@ -344,8 +414,9 @@ class PoseEstimator:
         return candidates
 
     def _check(self, refined, rmse, scan, source):
-        support, score, conflict = surface_agreement(self.model, refined, scan, tolerance=self.tolerance)
-        if score >= self.min_score and conflict <= self.max_conflict:
+        support, score, conflict, continuation = surface_agreement(
+            self.model, refined, scan, tolerance=self.tolerance, edge_tolerance=self.edge_tolerance)
+        if score >= self.min_score and conflict <= self.max_conflict and continuation <= self.max_continuation:
             return [(Detection(refined, score, conflict, rmse, len(support), source), support)]
         return []
 
