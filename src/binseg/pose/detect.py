@@ -45,11 +45,19 @@ class Detection:
     rmse: float
     num_support: int
     source: str
+    continuation: float = 0.0
+
+    @property
+    def quality(self) -> float:
+        """Ranking of competing poses: confirmed cells, less those the scan contradicts (it sees through the
+        part, or the surface runs on past the part's outline)."""
+        return self.num_support * (self.score - 2.0 * self.conflict - self.continuation)
 
     def to_json(self) -> dict:
         return {"T_world_from_part": self.T_world_from_part.round(9).tolist(), "score": round(self.score, 4),
                 "conflict": round(self.conflict, 4), "rmse_mm": round(self.rmse * 1000, 3),
-                "num_support_cells": self.num_support, "source": self.source}
+                "continuation": round(self.continuation, 4), "num_support_cells": self.num_support,
+                "source": self.source}
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,9 +152,10 @@ def _facing_sensor(normals: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def refine_pose(model_points: np.ndarray, model_normals: np.ndarray, pose: np.ndarray, target, *, distances: tuple[float, ...],
                 max_iterations: int = 20, point_to_point_last: bool = True) -> tuple[np.ndarray, float, float]:
     """Open3D ICP in stages of shrinking correspondence distance, each on the model points that face the
-    sensor in the current pose (hidden faces would pull a thin plate halfway to its back). Point-to-plane
-    first (fast convergence); the last stage point-to-point, because on a flat part point-to-plane lets the
-    model slide in the plane of its face.
+    sensor in the current pose (hidden faces would pull a thin plate halfway to its back). Point-to-point by
+    default: on a flat part the visible surface is nearly one plane, where point-to-plane is rank-deficient
+    and slides the model tens of millimetres (measured); point_to_point_last=False uses point-to-plane in all
+    stages but the last.
 
     model_points, model_normals : (M, 3) — part frame, metres. target : open3d PointCloud with normals. Returns (pose (4, 4) float64, fitness, inlier rmse metres).
     """
@@ -160,7 +169,7 @@ def refine_pose(model_points: np.ndarray, model_normals: np.ndarray, pose: np.nd
             return pose, 0.0, np.inf
         source = _to_o3d(model_points[visible])
         is_last = index == len(distances) - 1
-        estimation = (registration.TransformationEstimationPointToPoint() if is_last and point_to_point_last
+        estimation = (registration.TransformationEstimationPointToPoint() if is_last or point_to_point_last
                       else registration.TransformationEstimationPointToPlane())
         result = registration.registration_icp(
             source, target, distance, pose, estimation,
@@ -251,6 +260,8 @@ class PoseEstimator:
         self.min_score = float(min_score)
         self.max_conflict = float(max_conflict)
         self.max_continuation = float(max_continuation)
+        # The scan check's cells must be coarser than the model's sample spacing, or its footprint has gaps.
+        self.check_pixel = max(self.voxel, 1.3 * float(np.sqrt(self.model_area_per_sample)))
         #: An edge is a height step of at least half the sheet thickness.
         self.edge_tolerance = max(0.5 * model.thickness, 0.0005)
         centre, axes = _principal_axes(model.points.astype(np.float64))
@@ -308,7 +319,7 @@ class PoseEstimator:
         valid = finite_rows(points)
         timings = {}
         start = time.perf_counter()
-        scan = _scan_height_map(points[valid], pixel_size=self.voxel) if valid.any() else None
+        scan = _scan_height_map(points[valid], pixel_size=self.check_pixel) if valid.any() else None
         search = valid if workpiece_mask is None else valid & workpiece_mask
         if scan is None or search.sum() < 10:
             return PoseResult([], {"total": (time.perf_counter() - start) * 1e3})
@@ -351,7 +362,7 @@ class PoseEstimator:
                                      points=points, normals=normals)
                 if not found:
                     break
-                best = max(found, key=lambda c: c[0].num_support * c[0].score)
+                best = max(found, key=lambda c: c[0].quality)
                 candidates.append(best)
                 members = members & ~self._explained(best[0].T_world_from_part, points)
                 if members.sum() >= min_points:
@@ -388,7 +399,7 @@ class PoseEstimator:
             scene_points, scene_normals = np.asarray(target.points), np.asarray(target.normals)
             tree = cKDTree(scene_points)
         for members, poses in groups.values():
-            keep = 2
+            keep = 4
             if members is None:
                 # Each PPF pose is refined against the scene around it only (a KD tree per call on the whole
                 # scene would cost more than the ICP itself).
@@ -403,7 +414,7 @@ class PoseEstimator:
                     local = locals_[0] if locals_ else _to_o3d(points[members], normals[members])
                 locals_.append(local)
                 coarse.append(refine_pose(*self._icp_model, pose, local, distances=(4 * self.voxel,),
-                                          point_to_point_last=False, max_iterations=10))
+                                          max_iterations=15))
             best = sorted(range(len(poses)), key=lambda k: (-coarse[k][1], coarse[k][2]))[:keep]
             for k in best:
                 refined, fitness, rmse = refine_pose(*self._icp_model, coarse[k][0], locals_[k],
@@ -417,7 +428,7 @@ class PoseEstimator:
         support, score, conflict, continuation = surface_agreement(
             self.model, refined, scan, tolerance=self.tolerance, edge_tolerance=self.edge_tolerance)
         if score >= self.min_score and conflict <= self.max_conflict and continuation <= self.max_continuation:
-            return [(Detection(refined, score, conflict, rmse, len(support), source), support)]
+            return [(Detection(refined, score, conflict, rmse, len(support), source, continuation), support)]
         return []
 
     def _suppress(self, candidates, max_poses):
@@ -425,7 +436,7 @@ class PoseEstimator:
         confirmed cells are mostly claimed by a better one explains the same surface and is dropped."""
         claimed = set()
         kept = []
-        for candidate, support in sorted(candidates, key=lambda c: (-c[0].num_support * c[0].score, c[0].rmse)):
+        for candidate, support in sorted(candidates, key=lambda c: (-c[0].quality, c[0].rmse)):
             fresh = [cell for cell in support.tolist() if cell not in claimed]
             if len(fresh) < 0.7 * len(support):
                 continue

@@ -27,7 +27,7 @@ NUM_SAMPLES = 3000
 #: A rotation is a symmetry when it moves the samples less than this fraction of the diameter off the surface.
 SYMMETRY_TOLERANCE = 0.002
 #: Bumped whenever what the cache holds changes meaning.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,7 +36,7 @@ class PartModel:
 
     points, normals : (M, 3) float32 — evenly spaced surface samples and their outward unit normals.
     vertices, faces : (V, 3) float64 and (F, 3) int64 — the mesh, for pictures and posed PLY files.
-    centre : (3,) float64 — centroid of the surface samples; every symmetry keeps it in place.
+    centre : (3,) float64 — area-weighted centroid of the surface; every symmetry keeps it in place.
     symmetries : (S, 4, 4) float64 — T_part_from_part, the discrete symmetry group (identity first).
     symmetry_axis : (3,) float64 unit vector through `centre`, or None — a continuous rotational symmetry
         (washer, ring); `symmetries` then holds the flips that combine with it.
@@ -202,7 +202,7 @@ def part_model_from_mesh(vertices: np.ndarray, faces: np.ndarray, *, name: str =
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.min() < 0 or faces.max() >= len(vertices):
         raise InputError(f"faces of {name} must be a non-empty (F, 3) array of vertex indices, got shape {faces.shape}")
     points, normals = _sample_surface(vertices, faces, num_samples)
-    centre = points.mean(axis=0).astype(np.float64)
+    centre, _ = surface_moments(vertices, faces)          # exact: on every symmetry axis
     model = PartModel(name=name, points=points, normals=normals, vertices=vertices, faces=faces, centre=centre,
                       symmetries=np.eye(4)[None])
     if symmetries is None:
