@@ -156,3 +156,22 @@ def test_detect_validates_its_input(plate):
         estimator.detect(np.zeros((10, 3)), method="clusters")
     with pytest.raises(TypeError, match="model must be a PartModel"):
         PoseEstimator("plate.stl")
+
+
+def test_pose_command_writes_poses_and_picture(tmp_path, plate, monkeypatch):
+    from binseg.cli import main
+    from binseg.io.clouds import write_ply
+
+    monkeypatch.setenv("BINSEG_CACHE", str(tmp_path / "cache"))
+    mesh, _ = plate
+    mesh.copy().apply_scale(1000).export(tmp_path / "plate.stl")
+    points, _ = _scan(mesh, [], half=0.07)
+    write_ply(tmp_path / "floor.ply", points.astype(np.float32))
+    assert main(["pose", str(tmp_path / "floor.ply"), "--workpiece", str(tmp_path / "plate.stl"), "--units", "m",
+                 "--no-segment", "--out", str(tmp_path / "out")]) == 2           # 60 m across: refused
+    assert main(["pose", str(tmp_path / "floor.ply"), "--workpiece", str(tmp_path / "plate.stl"),
+                 "--no-segment", "--out", str(tmp_path / "out")]) == 0
+    import json
+
+    record = json.loads((tmp_path / "out" / "poses.json").read_text())
+    assert record["poses"] == [] and (tmp_path / "out" / "poses.png").is_file()

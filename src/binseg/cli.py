@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "binseg.simulation.command",
     "binseg.training.command",
     "binseg.evaluation.command",
+    "binseg.pose.command",
 )
 
 
