@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "binseg.training.command",
     "binseg.evaluation.command",
     "binseg.localization.command",
+    "binseg.pose.command",
 )
 
 
