@@ -325,3 +325,31 @@ def test_each_training_option_is_declared_once_and_reaches_train_config():
     assert config.augment is False and config.context is True and config.epochs == 350
     with pytest.raises(SystemExit):
         parser.parse_args(base + ["--loss", "dice"])
+
+
+@pytest.mark.parametrize("error, is_out_of_memory", [
+    (torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB"), True),
+    (MemoryError(), True),
+    # A failure that merely mentions memory is not an out-of-memory: it must surface unchanged.
+    (RuntimeError("DataLoader worker (pid 12) is killed by signal: Bus error. It is possible that dataloader's "
+                  "workers are out of shared memory"), False),
+    (RuntimeError("expected scalar type Float but found Half"), False),
+])
+def test_out_of_memory_is_recognised_by_type_not_by_text(toy_data, tmp_path, monkeypatch, error, is_out_of_memory):
+    import lightning
+
+    from binseg.training import train
+
+    def fit(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(lightning.Trainer, "fit", fit)
+    options = dict(data=[toy_data[1]], out=tmp_path / "run", preprocess=PREPROCESS, hyper={"base_channels": 4,
+                   "levels": 2}, epochs=1, batch_size=3, cache_dir=tmp_path / "cache", progress=False)
+    if is_out_of_memory:
+        with pytest.raises(InputError, match="ran out of memory on 64-pixel frames with batch size 3; lower"):
+            train(**options)
+    else:
+        with pytest.raises(type(error)) as raised:
+            train(**options)
+        assert raised.value is error

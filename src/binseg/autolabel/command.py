@@ -7,10 +7,10 @@ from pathlib import Path
 
 
 def _read_inputs(path: Path, args, *, role: str):
-    """Yield InputScan for a cloud file, a binseg dataset, one of its scan folders or a PhoXi folder."""
-    from binseg.autolabel.dataset import InputScan
-    from binseg.commands import load_input_cloud
-    from binseg.io.layout import (dataset_json_path, is_phoxi_folder, list_scan_dirs, read_dataset_info,
+    """Yield a Scan (name = where it came from, for messages and scan.json) for a cloud file, a binseg
+    dataset, one of its scan folders or a PhoXi folder."""
+    from binseg.cli_args import load_input_cloud
+    from binseg.io.layout import (Scan, dataset_json_path, is_phoxi_folder, list_scan_dirs, read_dataset_info,
                                   read_phoxi_scans, read_scan, scan_json_path)
     from binseg._checks import InputError
 
@@ -26,18 +26,19 @@ def _read_inputs(path: Path, args, *, role: str):
             folders = [path]
         elif is_phoxi_folder(path):
             for scan in read_phoxi_scans(path):
-                yield InputScan(name=f"{path}/{scan.name}", points=scan.points, labels=scan.labels, meta=scan.meta)
+                yield Scan(name=f"{path}/{scan.name}", points=scan.points, labels=scan.labels, meta=scan.meta)
             return
         else:
             raise InputError(f"{role} input {path} is a folder but not a binseg dataset, scan folder or PhoXi "
                              "folder; give point-cloud files or a dataset")
         for folder in folders:
             scan = read_scan(folder)
-            yield InputScan(name=str(folder), points=scan.points, labels=scan.labels, meta=scan.meta)
+            yield Scan(name=str(folder), points=scan.points, labels=scan.labels, meta=scan.meta)
         return
     cloud = load_input_cloud(path, args)
     points = cloud.points if cloud.organized_shape is None else cloud.points.reshape(cloud.organized_shape + (3,))
-    yield InputScan(name=str(path), points=points, labels=cloud.labels, meta={"source": "real"})
+    labels = None if cloud.labels is None else cloud.labels.reshape(points.shape[:-1])
+    yield Scan(name=str(path), points=points, labels=labels, meta={"source": "real"})
 
 
 def _count_inputs(paths: list[Path], role: str) -> int:
@@ -75,7 +76,7 @@ def config_from_args(args):
 def _run_autolabel(args) -> int:
     from binseg.autolabel.dataset import write_autolabel_dataset
     from binseg.autolabel.difference import build_reference, xy_overlap
-    from binseg.commands import preprocess_config_from_args
+    from binseg.cli_args import preprocess_config_from_args
     from binseg._checks import InputError
 
     config = config_from_args(args)
@@ -106,7 +107,7 @@ def _run_autolabel(args) -> int:
 
 
 def register(subparsers) -> None:
-    from binseg.commands import add_input_arguments, add_preprocess_arguments
+    from binseg.cli_args import add_input_arguments, add_preprocess_arguments
 
     parser = subparsers.add_parser(
         "autolabel", help="label filled-bin scans by comparing them with empty-bin scans",

@@ -1,7 +1,8 @@
 """Auto-labelling of whole scans and the labelled dataset it writes (the project layout of
 binseg.io.layout, label_source "auto"), so `binseg train` reads it unchanged, alone or mixed.
 
-EmptyReference + filled scans (points (H, W, 3) or (N, 3), metres, world frame) -> dataset folder.
+EmptyReference + filled scans (io.layout.Scan: points (H, W, 3) or (N, 3), metres, world frame; name = where
+the scan came from, kept in scan.json as "input") -> dataset folder.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import logging
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
@@ -28,26 +29,6 @@ from binseg.io.layout import Scan, dataset_json_path, scan_dir, write_dataset_in
 from binseg.types import IGNORE
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, eq=False)
-class InputScan:
-    """A filled (or empty) scan as read from a file or a dataset.
-
-    name : where it came from (file path, or dataset/scans/NNNNNN), for messages and scan.json.
-    points : (H, W, 3) organized or (N, 3) float32 — metres, world frame, z up; NaN = no return.
-    labels : same leading shape uint8, the input's own labels (e.g. the simulator's truth) or None.
-    meta : the input's scan.json (camera, poses) or {}.
-    """
-
-    name: str
-    points: np.ndarray
-    labels: np.ndarray | None = None
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def flat_points(self) -> np.ndarray:
-        return self.points.reshape(-1, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,7 +73,7 @@ def label_agreement(predicted: np.ndarray, truth: np.ndarray) -> dict:
     return {"mean_iou": mean_iou(confusion), "background_iou": float(ious[0]), "workpiece_iou": float(ious[1])}
 
 
-def _scan_meta(scan: InputScan, labels: AutoLabels, config: AutolabelConfig) -> dict:
+def _scan_meta(scan: Scan, labels: AutoLabels, config: AutolabelConfig) -> dict:
     meta = {key: value for key, value in scan.meta.items() if key not in ("label_source", "autolabel")}
     meta.update({"label_source": "auto", "source": scan.meta.get("source", "real"), "bin_id": config.bin_id,
                  "input": scan.name})
@@ -109,7 +90,7 @@ def _scan_meta(scan: InputScan, labels: AutoLabels, config: AutolabelConfig) -> 
     return meta
 
 
-def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: Iterable[InputScan], *,
+def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: Iterable[Scan], *,
                             config: AutolabelConfig, preprocess: PreprocessConfig, num_scans: int | None = None,
                             info: dict | None = None, overwrite: bool = False) -> dict:
     """Label every filled scan and write the dataset to out; returns a summary dict.

@@ -10,7 +10,7 @@ from binseg.training.options import GROUPS, add_train_arguments
 
 
 def _run_train(args) -> int:
-    from binseg.commands import preprocess_config_from_args
+    from binseg.cli_args import preprocess_config_from_args
     from binseg.config import REALTIME_PREPROCESS
     from binseg.training import train
     from binseg.training.options import train_options_from_args
@@ -53,7 +53,7 @@ def _run_export(args) -> int:
 
 
 def register(subparsers) -> None:
-    from binseg.commands import add_preprocess_arguments
+    from binseg.cli_args import add_preprocess_arguments
 
     parser = subparsers.add_parser(
         "train", help="train a network on labelled datasets",

@@ -13,7 +13,7 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_only
 
-from binseg._checks import InputError
+from binseg._checks import InputError, NetworkMemoryError
 from binseg.config import PreprocessConfig
 from binseg.training.options import TrainConfig, make_train_config
 
@@ -101,9 +101,7 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
         enable_model_summary=False)
     try:
         trainer.fit(module, train_loader, val_loader, ckpt_path=resume_from, weights_only=True)
-    except (RuntimeError, MemoryError) as error:
-        if "memory" not in str(error).lower() and not isinstance(error, MemoryError):
-            raise
+    except (torch.OutOfMemoryError, MemoryError, NetworkMemoryError):
         raise InputError(f"training ran out of memory on {preprocess.frame_size}-pixel frames with batch size "
                          f"{config.batch_size}; lower --batch-size, --crop-size or --frame-size") from None
     # Rank 0 alone exports and reports; the other ranks wait at a barrier until its files are written, so
