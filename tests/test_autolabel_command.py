@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 
 import numpy as np
@@ -133,3 +134,26 @@ def test_out_is_never_clobbered(scans, tmp_path, capsys):
     assert _run(*args[:-1], dataset) == 0
     assert _run(*args[:-1], dataset, "--overwrite", "--bin-id", "b2") == 0
     assert empty_bin_cloud_path(dataset, "b2").is_file() and not empty_bin_cloud_path(dataset, "bin0").exists()
+
+
+def test_a_rerun_removes_what_a_killed_run_left(scans, tmp_path, capsys):
+    import subprocess
+    import sys
+
+    out = tmp_path / "auto"
+    # What `kill -9` leaves: the hidden work folder of a run whose process is gone (a pid that has exited),
+    # one of an older binseg without a pid, and the moved-aside old dataset of an interrupted --overwrite.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True, check=True).stdout.strip()
+    stale = [tmp_path / f".auto.partial-{dead}-x1y2", tmp_path / ".auto.partial-abc123", tmp_path / f".auto.old-{dead}"]
+    for folder in stale:
+        (folder / "scans" / "000000").mkdir(parents=True)
+        (folder / "scans" / "000000" / "cloud.npz").write_bytes(b"half")
+    # A run still going (this test's own process stands for it) and a look-alike of another dataset stay.
+    running = tmp_path / f".auto.partial-{os.getppid()}-z9"
+    other = tmp_path / ".auto2.partial-123-a"
+    running.mkdir(), other.mkdir()
+    assert _run("--empty", scans["empty_a"], "--filled", scans["filled_a"], "--out", out) == 0
+    assert not any(folder.exists() for folder in stale)
+    assert running.is_dir() and other.is_dir() and read_dataset_info(out)["num_scans"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".auto.")) == [running.name]

@@ -114,6 +114,35 @@ def test_intrinsics_must_match_image(tmp_path):
         read_intrinsics(tmp_path / "bad.json")
 
 
+@pytest.mark.parametrize("record, message", [
+    ({"fx": "abc", "fy": 500, "cx": 2, "cy": 1}, "intrinsics fx in .* must be a finite number of pixels, got 'abc'"),
+    ({"fx": 500, "fy": 500, "cx": "1.5", "cy": 1}, "intrinsics cx in .* got '1.5'; write it as a JSON number"),
+    ({"fx": 500, "fy": True, "cx": 2, "cy": 1}, "intrinsics fy in .* got True"),
+    ({"fx": 500, "fy": 500, "cx": 2, "cy": None}, "intrinsics cy in .* got None"),
+    ({"fx": 500, "fy": 500, "cx": 2, "cy": 1, "width": "wide"}, "intrinsics width in .* whole number of pixels, got 'wide'"),
+    ({"fx": 500, "fy": 500, "cx": 2, "cy": 1, "height": 2.5}, "intrinsics height in .* got 2.5"),
+    ({"fx": 500, "fy": 500, "cx": 2, "cy": 1, "width": -4}, "intrinsics width in .* got -4"),
+    ({"K": [500, 0, 2]}, "intrinsics K in .* must be a 3x3 matrix of 9 finite numbers, got 3 numbers"),
+    ({"K": [[500, 0, 2], [0, "a", 1], [0, 0, 1]]}, "intrinsics K in .* got unreadable entries"),
+    ({"K": [[500, 0, 2], [0, 500], [0, 0, 1]]}, "intrinsics K in .* got unreadable entries"),
+    ({"K": "500 0 2 0 500 1 0 0 1"}, "intrinsics K in .* got unreadable entries"),
+])
+def test_malformed_intrinsics_name_the_field(tmp_path, record, message):
+    (tmp_path / "K.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match=message):
+        read_intrinsics(tmp_path / "K.json")
+
+
+def test_intrinsics_from_k_and_from_fields_agree(tmp_path):
+    (tmp_path / "K.json").write_text(json.dumps({"K": [[500, 0, 2.5], [0, 400, 1.5], [0, 0, 1]], "width": 6}))
+    assert read_intrinsics(tmp_path / "K.json") == Intrinsics(fx=500.0, fy=400.0, cx=2.5, cy=1.5, width=6)
+    (tmp_path / "K.json").write_text(json.dumps({"_fx": 500, "_fy": 400, "_cx": 2.5, "_cy": 1.5, "height": 4.0}))
+    assert read_intrinsics(tmp_path / "K.json") == Intrinsics(fx=500.0, fy=400.0, cx=2.5, cy=1.5, height=4)
+    # autolab's .intr layout: "_K": 0 beside the numbers
+    (tmp_path / "K.json").write_text(json.dumps({"_fx": 500, "_fy": 400, "_cx": 2.5, "_cy": 1.5, "_K": 0}))
+    assert read_intrinsics(tmp_path / "K.json") == Intrinsics(fx=500.0, fy=400.0, cx=2.5, cy=1.5)
+
+
 def test_extrinsics_formats(tmp_path):
     T = np.eye(4)
     T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
@@ -150,6 +179,11 @@ def test_extrinsics_must_be_rigid_and_invertible(tmp_path):
     (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
      b"end_header\n0 0 0\n", "is truncated: it declares 3 rows but holds 1"),
     (b"solid cube\nfacet normal 0 0 1\n", "is not a PLY file"),
+    (b"ply\nformat ascii 1.0\nelement vertex abc\nproperty float x\nproperty float y\nproperty float z\n"
+     b"end_header\n0 0 0\n", "damaged PLY header: 'element vertex abc' must read 'element <name> <count>'"),
+    (b"ply\nformat ascii 1.0\nelement vertex\nproperty float x\nend_header\n0\n", "'element vertex' must read"),
+    (b"ply\nformat ascii 1.0\nelement vertex -3\nproperty float x\nend_header\n0\n", "whole-number count"),
+    (b"ply\nformat\nelement vertex 1\nproperty float\nend_header\n0\n", "'property float' must read"),
 ])
 def test_truncated_or_empty_ply(tmp_path, content, message):
     (tmp_path / "bad.ply").write_bytes(content)
@@ -235,3 +269,112 @@ def test_importing_atomic_leaves_the_umask_alone():
             "print(oct(os.umask(0o022)))")
     output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert output.strip() == "0o27"
+
+
+def _truncations(data: bytes):
+    """The file cut at the start, inside the zip directory, inside the data, and one byte short."""
+    return {"start": data[:10], "half": data[:len(data) // 2], "directory": data[:-30], "one byte": data[:-1]}
+
+
+@pytest.mark.parametrize("cut", ["start", "half", "directory", "one byte"])
+def test_a_truncated_npz_is_one_clear_error_everywhere(tmp_path, cut):
+    from binseg.autolabel.files import LabelMapRecord, read_label_map, write_label_map
+    from binseg.io.layout import Scan, read_scan, write_dataset_info, write_scan
+    from binseg.io.npz import DamagedFileError
+    from binseg.types import Grid
+
+    points = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
+    write_dataset_info(tmp_path, {"name": "t"})
+    folder = write_scan(tmp_path, 0, Scan(points=points, labels=np.zeros(200, np.uint8), meta={}))
+    cloud = folder / "cloud.npz"
+    cloud.write_bytes(_truncations(cloud.read_bytes())[cut])
+    with pytest.raises(DamagedFileError, match=r"scan file .*cloud.npz is damaged or truncated \(.+\); delete "
+                                               "the scan folder and regenerate it"):
+        read_scan(folder)
+    with pytest.raises(DamagedFileError, match=r"point-cloud file .*cloud.npz is damaged or truncated"):
+        read_cloud(cloud)
+    label_map = tmp_path / "map.npz"
+    write_label_map(label_map, LabelMapRecord(cells=np.zeros((4, 5), np.uint8), grid=Grid((0, 0), 0.01, (4, 5)),
+                                              point_labels=np.zeros(200, np.uint8)))
+    label_map.write_bytes(_truncations(label_map.read_bytes())[cut])
+    with pytest.raises(DamagedFileError, match="label map .*map.npz is damaged or truncated"):
+        read_label_map(label_map)
+
+
+def test_a_bit_flip_inside_a_compressed_npz_is_caught_by_its_crc(tmp_path):
+    from binseg.io.npz import DamagedFileError, read_npz
+    from binseg.io.atomic import atomic_write_npz
+
+    path = atomic_write_npz(tmp_path / "a.npz", compress=False, points=np.zeros((1000, 3), np.float32))
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # inside the stored array: the zip's CRC-32 no longer matches
+    path.write_bytes(bytes(data))
+    with pytest.raises(DamagedFileError, match="a.npz is damaged or truncated"):
+        read_npz(path)
+    np.save(tmp_path / "single.npy", np.zeros(3))
+    with pytest.raises(DamagedFileError, match="single .npy array, not an .npz archive"):
+        read_npz(tmp_path / "single.npy")
+    with pytest.raises(FileNotFoundError):
+        read_npz(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize("failing", ["write", "fsync"])
+def test_a_full_disk_is_one_clear_error_and_leaves_no_temp_file(tmp_path, monkeypatch, failing):
+    import errno
+    import os
+
+    from binseg.io import atomic
+
+    target = tmp_path / "out" / "report.json"
+    atomic.atomic_write_json(target, {"old": True})  # an earlier, whole file must survive the failed write
+
+    def full(*args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, failing, full)
+    with pytest.raises(atomic.DiskFullError, match=r"no space left on the disk of .*out while writing report.json "
+                                                   r"\(\d+ bytes\); free some space or choose another output"):
+        atomic.atomic_write_json(target, {"new": list(range(100))})
+    monkeypatch.undo()
+    assert [p.name for p in target.parent.iterdir()] == ["report.json"]
+    assert json.loads(target.read_text()) == {"old": True}
+
+
+def test_a_full_disk_reaches_the_cli_as_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    import errno
+    import os
+
+    from binseg.cli import main
+
+    np.save(tmp_path / "cloud.npy", np.random.default_rng(0).uniform(0, 0.05, (500, 3)).astype(np.float32))
+    real_write = os.write
+    writes = []
+
+    def write(handle, data):  # the third file of the output folder hits a full disk
+        writes.append(handle)
+        if len(writes) == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(handle, data)
+
+    monkeypatch.setattr(os, "write", write)
+    assert main(["project", str(tmp_path / "cloud.npy"), "--out", str(tmp_path / "out")]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("binseg project: error: no space left on the disk of") and error.count("\n") == 1
+    assert not [p for p in (tmp_path / "out").rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_other_write_errors_pass_through_unchanged(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from binseg.io import atomic
+
+    def broken(*args):
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(os, "fsync", broken)
+    with pytest.raises(OSError) as raised:
+        atomic.atomic_write_bytes(tmp_path / "f.bin", b"x")
+    monkeypatch.undo()
+    assert raised.value.errno == errno.EIO and not isinstance(raised.value, atomic.DiskFullError)
+    assert list(tmp_path.iterdir()) == []

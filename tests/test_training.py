@@ -353,3 +353,26 @@ def test_out_of_memory_is_recognised_by_type_not_by_text(toy_data, tmp_path, mon
         with pytest.raises(type(error)) as raised:
             train(**options)
         assert raised.value is error
+
+
+def test_a_damaged_frame_cache_entry_is_rebuilt_not_trusted(toy_data, tmp_path, caplog):
+    sources = frames.list_scan_sources([toy_data[1]])[:3]
+    paths = frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)
+    whole = [path.read_bytes() for path in paths]
+    paths[0].write_bytes(whole[0][: len(whole[0]) // 2])  # torn write (disk full, kill -9 of another tool)
+    flipped = bytearray(whole[1])
+    flipped[len(flipped) // 2] ^= 0xFF  # a bit flip inside the stored frame: only the zip CRC sees it
+    paths[1].write_bytes(bytes(flipped))
+    from binseg.io.atomic import atomic_write_npz
+
+    atomic_write_npz(paths[2], compress=False, frame=np.zeros((32, 32), np.float32),  # a foreign frame size
+                     labels=np.zeros((32, 32), np.uint8), is_grid=np.ones((32, 32), bool))
+    with caplog.at_level("WARNING", logger="binseg.training.dataset"):
+        again = frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)
+    assert again == paths and [path.read_bytes() for path in again] == whole
+    assert sum("is damaged; rebuilding it" in record.message for record in caplog.records) == 3
+    caplog.clear()
+    frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)  # whole entries are reused silently
+    assert not caplog.records
+    dataset = frames.FrameDataset(again)
+    assert dataset[0][0].shape == (1, 64, 64)

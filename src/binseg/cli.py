@@ -41,14 +41,24 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(message)s")
     try:
         return int(args.handler(args) or 0)
-    except (InputError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError) as error:
-        message = str(error) if not isinstance(error, OSError) or not error.filename else (
-            f"{error.strerror or error}: {error.filename}" if error.strerror else str(error))
-        print(f"binseg {args.command}: error: {message}", file=sys.stderr)
+    except (InputError, FileNotFoundError, FileExistsError, NotADirectoryError, IsADirectoryError,
+            PermissionError) as error:
+        print(f"binseg {args.command}: error: {_one_line(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"binseg {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line(error: Exception) -> str:
+    """The error as one line: binseg's own messages as written, the OS's as '<reason>: <path>[; <what to do>]'."""
+    if isinstance(error, OSError) and error.filename and error.strerror:
+        message = f"{error.strerror}: {error.filename}"
+        if isinstance(error, PermissionError):
+            message += "; check the permissions of that path or choose another one"
+    else:
+        message = str(error)
+    return " ".join(message.split())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -7,8 +7,10 @@ the scan came from, kept in scan.json as "input") -> dataset folder.
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -108,7 +110,8 @@ def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: 
         raise InputError(f"--out {out} must be a binseg dataset or an empty folder to be overwritten, got a "
                          "folder of other files; choose another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
-    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    _remove_stale_partials(out)
+    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
     try:
         atomic_write_npz(empty_bin_cloud_path(partial, config.bin_id), points=reference.points)
         agreements, count, unreferenced = [], 0, []
@@ -154,3 +157,30 @@ def _replace_folder(partial: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(partial, out)
+
+
+def _remove_stale_partials(out: Path) -> None:
+    """Remove the hidden work folders (.<name>.partial-<pid>-*, .<name>.old-<pid>) that an earlier run into the
+    same out left when it was killed (kill -9, power loss): their process is gone. A folder of a run still
+    going (its pid alive) is left alone; one without a pid comes from an older binseg and is stale too."""
+    for folder in out.parent.glob(f".{glob.escape(out.name)}.*"):
+        match = re.fullmatch(rf"\.{re.escape(out.name)}\.(?:partial-(\d+)?.*|old-(\d+))", folder.name)
+        if match is None or not folder.is_dir():
+            continue
+        pid = match.group(1) or match.group(2)
+        if pid is not None and _is_running(int(pid)):
+            continue
+        logger.info("removing %s, left by an interrupted run", folder)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _is_running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # another user's process, or not a pid at all: leave the folder alone
+    return True

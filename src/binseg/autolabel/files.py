@@ -17,6 +17,7 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io.atomic import atomic_write_npz
+from binseg.io.npz import read_npz
 from binseg.io.layout import LABEL_MAP_SOURCES, empty_bin_cloud_path, label_map_path  # noqa: F401 (re-exported)
 from binseg.types import Grid
 
@@ -43,15 +44,15 @@ def write_label_map(path: Path, record: LabelMapRecord) -> Path:
 
 def read_label_map(path: Path) -> LabelMapRecord:
     path = Path(path)
+    arrays = read_npz(path, what="label map", hint="delete it and run autolabel (or the label editor) again")
     try:
-        with np.load(path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
         grid = Grid(origin_xy=tuple(arrays["grid_origin_xy"].tolist()),
                     pixel_size=float(arrays["grid_pixel_size"]), shape=tuple(arrays["grid_shape"].tolist()))
         record = LabelMapRecord(cells=arrays["cells"], grid=grid, point_labels=arrays["point_labels"],
                                 raw_cells=arrays.get("raw_cells"))
     except (OSError, ValueError, KeyError, EOFError) as error:
-        raise InputError(f"label map {path} is damaged or not a label map ({error})")
+        raise InputError(f"label map {path} is damaged or not a label map ({error}); delete it and run "
+                         "autolabel (or the label editor) again") from None
     if record.cells.shape != grid.shape:
         raise InputError(f"label map {path} must hold cells of its grid shape {grid.shape}, got {record.cells.shape}")
     return record

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
@@ -10,6 +11,16 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from binseg._checks import InputError
+
+#: errno values meaning the disk (or the user's quota) is full.
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+class DiskFullError(InputError):
+    """A write failed because the disk or the user's quota is full: not the input's fault but the user's to
+    fix, so the CLI reports it as one line with exit code 2."""
 
 
 def _create_temp(folder: Path, name: str) -> tuple[int, str]:
@@ -28,17 +39,25 @@ def _create_temp(folder: Path, name: str) -> tuple[int, str]:
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp = _create_temp(path.parent, path.name)
+    temp = None
     try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temp = _create_temp(path.parent, path.name)
+        try:
+            view = memoryview(data)
+            while view:  # os.write may write less than asked (signals, pipes, some file systems)
+                view = view[os.write(handle, view):]
+            os.fsync(handle)
+        finally:
+            os.close(handle)
         os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
+    except BaseException as error:
+        if temp is not None and os.path.exists(temp):
             os.unlink(temp)
+        if isinstance(error, OSError) and error.errno in _DISK_FULL:
+            raise DiskFullError(f"no space left on the disk of {path.parent} while writing {path.name} "
+                                f"({len(data):,} bytes); free some space or choose another output folder, "
+                                "then run again (nothing half-written was left)") from None
         raise
     return path
 

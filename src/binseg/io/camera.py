@@ -49,14 +49,46 @@ def read_intrinsics(path: str | Path) -> Intrinsics:
     if not isinstance(record, dict):
         raise InputError(f"intrinsics file {path} must hold a JSON object with fx, fy, cx, cy")
     record = {key.lstrip("_"): value for key, value in record.items()}
-    if isinstance(record.get("K"), list):
-        matrix = np.asarray(record["K"], dtype=float).reshape(3, 3)
+    # autolab's .intr files write "_K": 0 beside the four numbers: a K that is no list is only read when
+    # the numbers are missing.
+    if "K" in record and (isinstance(record["K"], list) or "fx" not in record):
+        matrix = _matrix_field(record["K"], path)
         record.update(fx=matrix[0, 0], fy=matrix[1, 1], cx=matrix[0, 2], cy=matrix[1, 2])
     missing = [key for key in ("fx", "fy", "cx", "cy") if key not in record]
     if missing:
         raise InputError(f"intrinsics file {path} must give fx, fy, cx, cy; missing {', '.join(missing)}")
-    size = {key: int(record[key]) for key in ("width", "height") if record.get(key) is not None}
-    return Intrinsics(float(record["fx"]), float(record["fy"]), float(record["cx"]), float(record["cy"]), **size)
+    values = {key: _number_field(record, key, path) for key in ("fx", "fy", "cx", "cy")}
+    size = {key: _size_field(record, key, path) for key in ("width", "height") if record.get(key) is not None}
+    return Intrinsics(**values, **size)
+
+
+def _number_field(record: dict, key: str, path: Path) -> float:
+    value = record[key]
+    # bool is an int to Python, and a JSON string of digits is a typo in a hand-written file: refuse both.
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not np.isfinite(value):
+        raise InputError(f"intrinsics {key} in {path} must be a finite number of pixels, got {value!r}; "
+                         "write it as a JSON number")
+    return float(value)
+
+
+def _size_field(record: dict, key: str, path: Path) -> int:
+    value = record[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value <= 0:
+        raise InputError(f"intrinsics {key} in {path} must be a positive whole number of pixels, got {value!r}; "
+                         "write the image size as JSON integers, or leave it out")
+    return int(value)
+
+
+def _matrix_field(value, path: Path) -> np.ndarray:
+    try:
+        matrix = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        matrix = None
+    if matrix is None or matrix.size != 9 or not np.isfinite(matrix).all():
+        shape = "unreadable entries" if matrix is None else f"{matrix.size} numbers"
+        raise InputError(f"intrinsics K in {path} must be a 3x3 matrix of 9 finite numbers, got {shape}; "
+                         "write [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+    return matrix.reshape(3, 3)
 
 
 def _parse_matrix_text(text: str, path: Path) -> np.ndarray:

@@ -14,6 +14,7 @@ import numpy as np
 
 from binseg._checks import InputError, check_depth_image
 from binseg.io.atomic import atomic_write_bytes
+from binseg.io.npz import DAMAGED_FILE_ERRORS, read_npz
 from binseg.io.camera import Intrinsics, check_transform, depth_to_points, read_extrinsics, read_intrinsics
 from binseg.types import UNITS, PointCloud
 
@@ -63,12 +64,18 @@ def _check_ply_complete(path: Path) -> None:
         raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header")
     body_start = head.index(b"\n", end) + 1
     header = head[:end].decode("latin-1").splitlines()
-    fmt = next((line.split()[1] for line in header if line.startswith("format")), "ascii")
+    fmt = next((line.split()[1] for line in header if line.startswith("format ") and len(line.split()) > 1), "ascii")
     elements: list[list] = []
     for line in header:
         fields = line.split()
         if fields[:1] == ["element"]:
+            if len(fields) != 3 or not fields[2].isdigit():
+                raise InputError(f"{path} has a damaged PLY header: '{line.strip()}' must read 'element <name> "
+                                 "<count>' with a whole-number count; re-export the file")
             elements.append([fields[1], int(fields[2]), 0])
+        elif fields[:1] == ["property"] and len(fields) < 3:
+            raise InputError(f"{path} has a damaged PLY header: '{line.strip()}' must read 'property <type> "
+                             "<name>'; re-export the file")
         elif fields[:1] == ["property"] and elements:
             elements[-1][2] = None if fields[1] == "list" or elements[-1][2] is None else \
                 elements[-1][2] + _PLY_SIZES.get(fields[1], 0)
@@ -133,23 +140,20 @@ def _read_text(path: Path) -> np.ndarray:
 
 def _read_array_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(points or depth array, per-point labels or None); a dataset scan's cloud.npz carries labels."""
-    try:
-        if path.suffix.lower() == ".npy":
+    if path.suffix.lower() == ".npy":
+        try:
             return np.load(path, allow_pickle=False), None
-        with np.load(path, allow_pickle=False) as archive:
-            labels = archive["labels"] if "labels" in archive.files else None
-            for key in ("points", "xyz", "cloud", "depth"):
-                if key in archive.files:
-                    return archive[key], labels
-            if len(archive.files) == 1:
-                return archive[archive.files[0]], None
-            raise InputError(
-                f"{path} must hold an array named 'points' (or a single array), got {', '.join(archive.files)}"
-            )
-    except InputError:
-        raise
-    except (ValueError, OSError, EOFError) as error:
-        raise InputError(f"could not read {path}: the file is truncated or not a NumPy file ({error})")
+        except DAMAGED_FILE_ERRORS as error:
+            raise InputError(f"could not read {path}: the file is truncated or not a NumPy file ({error}); "
+                             "save the points again with numpy.save") from None
+    arrays = read_npz(path, what="point-cloud file", hint="save the points again with numpy.savez")
+    labels = arrays.get("labels")
+    for key in ("points", "xyz", "cloud", "depth"):
+        if key in arrays:
+            return arrays[key], labels
+    if len(arrays) == 1:
+        return next(iter(arrays.values())), None
+    raise InputError(f"{path} must hold an array named 'points' (or a single array), got {', '.join(arrays)}")
 
 
 def _read_depth_png(path: Path, depth_scale: float) -> np.ndarray:

@@ -34,6 +34,7 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.io.atomic import atomic_write_json, atomic_write_npz
+from binseg.io.npz import read_npz
 from binseg.types import BACKGROUND, CLASS_NAMES, IGNORE, SEMANTIC_CLASSES, WORKPIECE, PointCloud
 
 FORMAT_NAME = "binseg-dataset"
@@ -212,10 +213,13 @@ def read_scan(scan_folder: Path, *, apply_roi: bool = True) -> Scan:
         raise InputError(f"scan {scan_folder} is incomplete: it needs cloud.npz and scan.json")
     try:
         meta = json.loads(meta_path.read_text())
-        with np.load(npz_path, allow_pickle=False) as archive:
-            arrays = {name: archive[name] for name in archive.files}
-    except (ValueError, OSError, EOFError, json.JSONDecodeError) as error:
-        raise InputError(f"scan {scan_folder} is damaged ({error}); delete it and regenerate")
+    except (ValueError, OSError) as error:
+        raise InputError(f"scan {scan_folder} is damaged: {meta_path.name} is not JSON ({error}); delete the "
+                         "scan folder and regenerate it")
+    if not isinstance(meta, dict):
+        raise InputError(f"scan {scan_folder} is damaged: {meta_path.name} must hold a JSON object, got "
+                         f"{type(meta).__name__}; delete the scan folder and regenerate it")
+    arrays = read_npz(npz_path, what="scan file", hint="delete the scan folder and regenerate it")
     if "points" not in arrays:
         raise InputError(f"{npz_path} must hold an array 'points'")
     scan = Scan(points=arrays["points"], labels=arrays.get("labels"), semantic=arrays.get("semantic"),

@@ -134,7 +134,12 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
 
     path = Path(cache_dir) / f"{cache_key(source, config)}.npz"
     if path.is_file():
-        return path
+        if _is_valid_frame_file(path, config.frame_size):
+            return path
+        # A torn or foreign cache entry (disk full, another tool, a bit flip) is rebuilt, never trusted:
+        # the cache must not turn one bad write into a failure of every later run.
+        log.warning("frame cache entry %s is damaged; rebuilding it from %s", path, source.key)
+        path.unlink(missing_ok=True)
     scan = source.read()
     if scan.labels is None:
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
@@ -145,6 +150,21 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
                      is_grid=prepared.is_grid)
     return path
+
+
+def _is_valid_frame_file(path: Path, frame_size: int) -> bool:
+    """Whether a cache entry holds whole frame / labels / is_grid arrays of the configured frame size (it is
+    read fully, so the zip's CRC checks every byte)."""
+    from binseg.io.npz import DamagedFileError, read_npz
+
+    try:
+        arrays = read_npz(path)
+    except DamagedFileError:
+        return False
+    expected = {"frame": np.float32, "labels": np.uint8, "is_grid": np.bool_}
+    return set(arrays) == set(expected) and all(
+        arrays[name].shape == (frame_size, frame_size) and arrays[name].dtype == dtype
+        for name, dtype in expected.items())
 
 
 def prepare_frames(sources: list[ScanSource], config: PreprocessConfig, cache_dir: Path | None = None, *,
