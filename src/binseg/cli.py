@@ -25,8 +25,16 @@ COMMAND_MODULES = (
 )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with binseg's error form: one line naming the option and where to look (argparse's own
+    prints the whole usage first, which buries the line that matters). Subparsers inherit the class."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}; see `{self.prog} --help`\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="binseg", description="Workpiece segmentation of bin-picking point clouds.")
+    parser = _Parser(prog="binseg", description="Workpiece segmentation of bin-picking point clouds.")
     parser.add_argument("--version", action="version", version=f"binseg {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -50,12 +58,17 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+_OS_ERROR_HINTS = {PermissionError: "; check the permissions of that path or choose another one",
+                   FileExistsError: "; choose another path, or move that file away",
+                   NotADirectoryError: "; a part of that path is a file, not a folder: choose another path",
+                   IsADirectoryError: "; give a file there, not a folder"}
+
+
 def _one_line(error: Exception) -> str:
     """The error as one line: binseg's own messages as written, the OS's as '<reason>: <path>[; <what to do>]'."""
     if isinstance(error, OSError) and error.filename and error.strerror:
         message = f"{error.strerror}: {error.filename}"
-        if isinstance(error, PermissionError):
-            message += "; check the permissions of that path or choose another one"
+        message += _OS_ERROR_HINTS.get(type(error), "")
     else:
         message = str(error)
     return " ".join(message.split())

@@ -95,7 +95,7 @@ def expand_inputs(inputs: list[str]) -> list[Path]:
         elif any(char in item for char in "*?["):
             matches = sorted(Path(p) for p in glob.glob(item))
             if not matches:
-                raise InputError(f"input pattern {item!r} matches no file")
+                raise InputError(f"input pattern {item!r} matches no file; check the folder and the pattern")
             files += matches
         elif path.is_file():
             files.append(path)

@@ -44,6 +44,10 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
     from binseg.segment import Segmenter
     from binseg.training.dataset import list_scan_sources
 
+    if isinstance(num_worst, bool) or int(num_worst) != num_worst or num_worst < 0:
+        raise InputError(f"--worst must be a whole number >= 0 of overlay pictures, got {num_worst!r}; "
+                         "pass 0 for none")
+
     segmenter = model if isinstance(model, Segmenter) else Segmenter.from_loaded(model)
     config = segmenter.preprocess_config
     sources = list_scan_sources([Path(d) for d in data])

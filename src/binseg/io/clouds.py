@@ -61,7 +61,8 @@ def _check_ply_complete(path: Path) -> None:
         head = file.read(65536)
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header")
+        raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header; give a PLY file, "
+                         "or name the file after its real format")
     body_start = head.index(b"\n", end) + 1
     header = head[:end].decode("latin-1").splitlines()
     fmt = next((line.split()[1] for line in header if line.startswith("format ") and len(line.split()) > 1), "ascii")
@@ -87,7 +88,8 @@ def _check_ply_complete(path: Path) -> None:
         needed = sum(count for _, count, _ in elements)
         vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
         if lines < min(needed, vertices) or (lines < needed and elements[-1][0] == "vertex"):
-            raise InputError(f"{path} is truncated: it declares {needed} rows but holds {lines}")
+            raise InputError(f"{path} is truncated: it declares {needed} rows but holds {lines}; copy or "
+                             "export the file again")
         return
     expected = 0
     for name, count, row_size in elements:
@@ -95,7 +97,8 @@ def _check_ply_complete(path: Path) -> None:
             return  # list properties (faces): sizes vary, leave it to the reader
         expected += count * row_size
     if size < expected:
-        raise InputError(f"{path} is truncated: its header needs {expected} bytes of data but it holds {size}")
+        raise InputError(f"{path} is truncated: its header needs {expected} bytes of data but it holds {size}; "
+                         "copy or export the file again")
 
 
 def _header_text(path: Path, limit: int = 4096) -> str:
@@ -130,7 +133,8 @@ def _read_text(path: Path) -> np.ndarray:
         table = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_header), ndmin=2, dtype=np.float64,
                            comments="#")
     except ValueError as error:
-        raise InputError(f"could not read {path} as an XYZ text table: {error}")
+        raise InputError(f"could not read {path} as an XYZ text table ({error}); give numeric x, y, z columns "
+                         "(one header line and # comments are allowed)") from None
     if table.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     if table.shape[1] < 3:
@@ -196,6 +200,9 @@ def read_cloud(
     if frame not in FRAMES:
         raise InputError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
     scale = _unit_scale(units)
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"--depth-scale must be a positive number of metres per count, got {depth_scale}; "
+                         "e.g. 0.001 for millimetre depth PNGs")
     suffix = path.suffix.lower()
     if suffix not in CLOUD_SUFFIXES:
         raise InputError(
@@ -203,7 +210,7 @@ def read_cloud(
             f"use one of {', '.join(CLOUD_SUFFIXES)}"
         )
     if path.stat().st_size == 0:
-        raise InputError(f"input cloud {path} is an empty file")
+        raise InputError(f"input cloud {path} is an empty file; give a point-cloud file that holds points")
     if isinstance(intrinsics, (str, os.PathLike)):
         intrinsics = read_intrinsics(intrinsics)
     is_depth_image = False
@@ -244,10 +251,11 @@ def read_cloud(
         missing = ~np.isfinite(points).all(axis=1) | (points == 0).all(axis=1)
         points[missing] = np.nan
     if len(points) == 0:
-        raise InputError(f"input cloud {path} has no points")
+        raise InputError(f"input cloud {path} has no points; give a scan that holds points")
     valid = np.isfinite(points).all(axis=1)
     if not valid.any():
-        raise InputError(f"input cloud {path} has no valid points: all {len(points)} are NaN, inf or zero")
+        raise InputError(f"input cloud {path} has no valid points: all {len(points)} are NaN, inf or zero; check "
+                         "the scan (a frame without returns?) and give one with measured points")
 
     if extrinsics is not None and not isinstance(extrinsics, np.ndarray):
         extrinsics = read_extrinsics(extrinsics)

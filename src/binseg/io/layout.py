@@ -142,7 +142,8 @@ def write_dataset_info(dataset: Path, info: dict) -> Path:
 def read_dataset_info(dataset: Path) -> dict:
     path = dataset_json_path(dataset)
     if not path.is_file():
-        raise InputError(f"{dataset} is not a binseg dataset: it has no dataset.json")
+        raise InputError(f"{dataset} is not a binseg dataset: it has no dataset.json; give a folder written by "
+                         "`binseg simulate` or `binseg autolabel`")
     try:
         info = json.loads(path.read_text())
     except json.JSONDecodeError as error:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from binseg._checks import InputError
 from binseg.io.layout import SEGMENT_FILES
 
 
@@ -54,10 +55,21 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
     }
 
 
+def check_output_folder(out: Path) -> None:
+    """--out must be a folder or not exist yet (it is created); a file of that name is refused."""
+    out = Path(out)
+    for folder in (out, *out.parents):
+        if folder.exists():
+            if not folder.is_dir():
+                raise InputError(f"--out {out} must be a folder, but {folder} is a file; choose another --out")
+            return
+
+
 def write_outputs(out: Path, outputs: dict) -> None:
     """Write each file of outputs (as from segmentation_outputs) into out, atomically."""
     from binseg.io.atomic import atomic_write_bytes, atomic_write_json, atomic_write_npy
 
+    check_output_folder(out)
     for name, value in outputs.items():
         if isinstance(value, dict):
             atomic_write_json(Path(out) / name, value)
