@@ -1,16 +1,22 @@
 """End-to-end speed of Segmenter on a simulated 512x512 scan (about 260k points), per stage, for the torch
 and onnx backends, as a ratio to the paper's 80 ms (its FCN-8s alone on a V100 GPU); and the paper-faithful
-FCN-8s at 800x800 on this CPU for comparison.
+FCN-8s at 800x800 on this CPU for comparison. Then latency under load (#14): p50 / p99 of a whole
+segment() call on an idle machine and with one other busy process (started here, bounded in time), for the
+old thread policy (the network uses every core) and binseg's default (binseg.segment.default_num_threads),
+with the ratios loaded / idle and new / old.
 
-    .venv/bin/python benchmarks/segment.py [--model M] [--repeats 20] [--skip-fcn]
+    .venv/bin/python benchmarks/segment.py [--model M] [--repeats 20] [--load-repeats 100] [--skip-fcn]
+        [--skip-load]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
-import tempfile
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -35,11 +41,71 @@ def time_segmenter(segmenter, points, repeats):
     return {key: float(np.median([row[key] for row in rows])) for key in rows[0]}
 
 
+@contextlib.contextmanager
+def busy_process(seconds: float):
+    """One other process spinning on a core, as a robot cell's vision PC always runs other work. It ends
+    itself after `seconds` even if this script is killed, and is stopped when the block ends."""
+    code = f"import time\nend = time.time() + {seconds}\nwhile time.time() < end: pass"
+    process = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        time.sleep(0.5)  # let the scheduler see it before timing
+        yield
+    finally:
+        process.kill()
+        process.wait()
+
+
+def segment_latencies(segmenter, points, repeats: int) -> np.ndarray:
+    """Wall time of whole segment() calls, ms (after two warm-ups)."""
+    for _ in range(2):
+        segmenter.segment(points)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        segmenter.segment(points)
+        times.append((time.perf_counter() - start) * 1e3)
+    return np.asarray(times)
+
+
+def latency_under_load(model, points, repeats: int) -> None:
+    from binseg.segment import Segmenter, available_cores, default_num_threads
+
+    cores = available_cores()
+    policies = {"old: all cores": cores, "new: default": None}
+    print(f"\nlatency under load: {repeats} whole segment() calls per row; 'loaded' = one other busy process "
+          f"(python busy loop); {cores} cores available, default_num_threads() = {default_num_threads()}")
+    print(f"{'backend':<8}{'policy':<18}{'threads':>8}{'idle p50':>10}{'idle p99':>10}{'load p50':>10}"
+          f"{'load p99':>10}{'load/idle p50':>15}{'p99':>6}")
+    table = {}
+    for backend in ("torch", "onnx"):
+        for name, threads in policies.items():
+            segmenter = Segmenter.load(model, backend=backend, num_threads=threads)
+            idle = segment_latencies(segmenter, points, repeats)
+            with busy_process(seconds=repeats * 2.0 + 30):
+                loaded = segment_latencies(segmenter, points, repeats)
+            row = {"idle": np.percentile(idle, [50, 99]), "loaded": np.percentile(loaded, [50, 99])}
+            table[backend, name] = row
+            used = threads or default_num_threads()
+            print(f"{backend:<8}{name:<18}{used:>8}{row['idle'][0]:10.1f}{row['idle'][1]:10.1f}"
+                  f"{row['loaded'][0]:10.1f}{row['loaded'][1]:10.1f}"
+                  f"{row['loaded'][0] / row['idle'][0]:14.2f}x{row['loaded'][1] / row['idle'][1]:5.2f}x")
+    old, new = policies
+    for backend in ("torch", "onnx"):
+        before, after = table[backend, old], table[backend, new]
+        print(f"{backend}: new / old policy  idle p50 {after['idle'][0] / before['idle'][0]:.2f}x, "
+              f"p99 {after['idle'][1] / before['idle'][1]:.2f}x;  loaded p50 "
+              f"{after['loaded'][0] / before['loaded'][0]:.2f}x, p99 {after['loaded'][1] / before['loaded'][1]:.2f}x"
+              f"  (target: new loaded within 1.5x of new idle: "
+              f"{'met' if after['loaded'][1] <= 1.5 * after['idle'][1] and after['loaded'][0] <= 1.5 * after['idle'][0] else 'NOT met'})")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--load-repeats", type=int, default=100)
     parser.add_argument("--skip-fcn", action="store_true")
+    parser.add_argument("--skip-load", action="store_true")
     args = parser.parse_args()
 
     from binseg.segment import Segmenter
@@ -80,6 +146,10 @@ def main() -> None:
         print(f"paper-faithful FCN-8s, one 800x800 forward on this CPU: {fcn_ms:.0f} ms = {fcn_ms / PAPER_MS:.0f}x "
               f"the paper's 80 ms on a V100; the default pipeline is {fcn_ms / results['onnx']['segment_total']:.0f}x "
               "faster end to end")
+
+
+    if not args.skip_load:
+        latency_under_load(args.model, points, args.load_repeats)
 
 
 if __name__ == "__main__":

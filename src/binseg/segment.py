@@ -12,7 +12,10 @@ Thread safety: a Segmenter is read-only after load(); segment() allocates its ow
 in inference_mode and onnxruntime's InferenceSession.run are safe to call from several threads. Each call
 already uses all cores, so threads add latency, not throughput: prefer one Segmenter per process.
 
-Threads: loading changes no process-wide setting. With the onnx backend, num_threads is the session's
+Threads: by default the network uses default_num_threads() (half the available cores, at least one): with
+every core, one other busy process makes each parallel step wait for the thread that shares its core
+(measured on 2 cores: median 49 -> 160 ms, worst 342 ms; one thread stays at about 60 ms; see README and
+benchmarks/segment.py). Loading changes no process-wide setting. With the onnx backend, num_threads is the session's
 own. With the torch backend, PyTorch has only a process-wide thread count, so num_threads is applied for
 the duration of each segment() call and restored afterwards (do not mix it with other torch work running
 in parallel threads of the same process).
@@ -38,7 +41,18 @@ from binseg.types import PointCloud
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
 BACKENDS = ("torch", "onnx")
 
-__all__ = ["Segmenter", "Segmentation", "DEFAULT_MODEL", "BACKENDS"]
+__all__ = ["Segmenter", "Segmentation", "DEFAULT_MODEL", "BACKENDS", "default_num_threads"]
+
+
+def available_cores() -> int:
+    """CPUs this process may run on (its affinity mask, e.g. a container's or taskset's share)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def default_num_threads() -> int:
+    """binseg's thread policy for the network: half the available cores, at least one, so that up to that
+    many other busy processes leave every network thread a core of its own."""
+    return max(1, available_cores() // 2)
 
 
 @contextlib.contextmanager
@@ -76,12 +90,13 @@ class Segmenter:
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
-        num_threads : CPU threads of the network (see the module docstring); None = the library's default.
+        num_threads : CPU threads of the network (see the module docstring); None = default_num_threads().
         pixel_size_rule : override the model's rule ("auto" lets a larger bin use a coarser pixel size).
         roi : (x_min, x_max, y_min, y_max) metres: project only this box (e.g. the bin) instead of the
             cloud's robust extent; points outside get background.
         """
         _check_options(backend, num_threads)
+        num_threads = num_threads or default_num_threads()
         path = Path(model) if model is not None else DEFAULT_MODEL
         if not path.is_file():
             if model is None:
@@ -112,6 +127,7 @@ class Segmenter:
                     roi: tuple[float, float, float, float] | None = None) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
+        num_threads = num_threads or default_num_threads()
         path = loaded.path
         if getattr(loaded.model, "is_patchwise", False) and backend == "onnx":
             raise InputError(f"model {path} is the patch-wise baseline, which runs only with --backend torch")

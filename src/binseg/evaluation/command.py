@@ -33,6 +33,7 @@ def register(subparsers) -> None:
     parser.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders with labels")
     parser.add_argument("--out", type=Path, required=True, help="report path stem: writes OUT.json, OUT.md, OUT_worst/")
     parser.add_argument("--worst", type=int, default=4, help="overlay pictures of this many worst scans (default 4)")
-    parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
+    parser.add_argument("--num-threads", type=int, default=None,
+                        help="CPU threads of the network (default: half the available cores, at least one)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_run_evaluate)
