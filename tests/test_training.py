@@ -334,6 +334,8 @@ def test_each_training_option_is_declared_once_and_reaches_train_config():
     (RuntimeError("DataLoader worker (pid 12) is killed by signal: Bus error. It is possible that dataloader's "
                   "workers are out of shared memory"), False),
     (RuntimeError("expected scalar type Float but found Half"), False),
+    (OSError(28, "No space left on device"), "disk"),  # errno.ENOSPC from Lightning's log or .ckpt writes
+    (OSError(5, "Input/output error"), False),
 ])
 def test_out_of_memory_is_recognised_by_type_not_by_text(toy_data, tmp_path, monkeypatch, error, is_out_of_memory):
     import lightning
@@ -346,7 +348,10 @@ def test_out_of_memory_is_recognised_by_type_not_by_text(toy_data, tmp_path, mon
     monkeypatch.setattr(lightning.Trainer, "fit", fit)
     options = dict(data=[toy_data[1]], out=tmp_path / "run", preprocess=PREPROCESS, hyper={"base_channels": 4,
                    "levels": 2}, epochs=1, batch_size=3, cache_dir=tmp_path / "cache", progress=False)
-    if is_out_of_memory:
+    if is_out_of_memory == "disk":
+        with pytest.raises(InputError, match="no space left on the disk of .*run while training wrote"):
+            train(**options)
+    elif is_out_of_memory:
         with pytest.raises(InputError, match="ran out of memory on 64-pixel frames with batch size 3; lower"):
             train(**options)
     else:

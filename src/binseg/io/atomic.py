@@ -14,8 +14,8 @@ import numpy as np
 
 from binseg._checks import InputError
 
-#: errno values meaning the disk (or the user's quota) is full.
-_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+#: errno values meaning the disk (or the user's quota) is full (also read by training/loop.py).
+DISK_FULL_ERRNOS = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
 
 
 class DiskFullError(InputError):
@@ -54,7 +54,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     except BaseException as error:
         if temp is not None and os.path.exists(temp):
             os.unlink(temp)
-        if isinstance(error, OSError) and error.errno in _DISK_FULL:
+        if isinstance(error, OSError) and error.errno in DISK_FULL_ERRNOS:
             raise DiskFullError(f"no space left on the disk of {path.parent} while writing {path.name} "
                                 f"({len(data):,} bytes); free some space or choose another output folder, "
                                 "then run again (nothing half-written was left)") from None

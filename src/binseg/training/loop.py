@@ -15,6 +15,7 @@ from lightning.pytorch.utilities import rank_zero_only
 
 from binseg._checks import InputError, NetworkMemoryError
 from binseg.config import PreprocessConfig
+from binseg.io.atomic import DISK_FULL_ERRNOS, DiskFullError
 from binseg.training.options import TrainConfig, make_train_config
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,11 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig = Preproc
     except (torch.OutOfMemoryError, MemoryError, NetworkMemoryError):
         raise InputError(f"training ran out of memory on {preprocess.frame_size}-pixel frames with batch size "
                          f"{config.batch_size}; lower --batch-size, --crop-size or --frame-size") from None
+    except OSError as error:  # Lightning's own writes (logs, .ckpt) on a full disk
+        if error.errno not in DISK_FULL_ERRNOS:
+            raise
+        raise DiskFullError(f"no space left on the disk of {out} while training wrote its logs or checkpoints; "
+                            "free some space or choose another --out, then run again with --resume") from None
     # Rank 0 alone exports and reports; the other ranks wait at a barrier until its files are written, so
     # every process of a DDP job ends after the run is complete (and none reads a best.pt not there yet).
     if not trainer.is_global_zero:
