@@ -325,3 +325,59 @@ def test_each_training_option_is_declared_once_and_reaches_train_config():
     assert config.augment is False and config.context is True and config.epochs == 350
     with pytest.raises(SystemExit):
         parser.parse_args(base + ["--loss", "dice"])
+
+
+@pytest.mark.parametrize("error, is_out_of_memory", [
+    (torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB"), True),
+    (MemoryError(), True),
+    # A failure that merely mentions memory is not an out-of-memory: it must surface unchanged.
+    (RuntimeError("DataLoader worker (pid 12) is killed by signal: Bus error. It is possible that dataloader's "
+                  "workers are out of shared memory"), False),
+    (RuntimeError("expected scalar type Float but found Half"), False),
+    (OSError(28, "No space left on device"), "disk"),  # errno.ENOSPC from Lightning's log or .ckpt writes
+    (OSError(5, "Input/output error"), False),
+])
+def test_out_of_memory_is_recognised_by_type_not_by_text(toy_data, tmp_path, monkeypatch, error, is_out_of_memory):
+    import lightning
+
+    from binseg.training import train
+
+    def fit(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(lightning.Trainer, "fit", fit)
+    options = dict(data=[toy_data[1]], out=tmp_path / "run", preprocess=PREPROCESS, hyper={"base_channels": 4,
+                   "levels": 2}, epochs=1, batch_size=3, cache_dir=tmp_path / "cache", progress=False)
+    if is_out_of_memory == "disk":
+        with pytest.raises(InputError, match="no space left on the disk of .*run while training wrote"):
+            train(**options)
+    elif is_out_of_memory:
+        with pytest.raises(InputError, match="ran out of memory on 64-pixel frames with batch size 3; lower"):
+            train(**options)
+    else:
+        with pytest.raises(type(error)) as raised:
+            train(**options)
+        assert raised.value is error
+
+
+def test_a_damaged_frame_cache_entry_is_rebuilt_not_trusted(toy_data, tmp_path, caplog):
+    sources = frames.list_scan_sources([toy_data[1]])[:3]
+    paths = frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)
+    whole = [path.read_bytes() for path in paths]
+    paths[0].write_bytes(whole[0][: len(whole[0]) // 2])  # torn write (disk full, kill -9 of another tool)
+    flipped = bytearray(whole[1])
+    flipped[len(flipped) // 2] ^= 0xFF  # a bit flip inside the stored frame: only the zip CRC sees it
+    paths[1].write_bytes(bytes(flipped))
+    from binseg.io.atomic import atomic_write_npz
+
+    atomic_write_npz(paths[2], compress=False, frame=np.zeros((32, 32), np.float32),  # a foreign frame size
+                     labels=np.zeros((32, 32), np.uint8), is_grid=np.ones((32, 32), bool))
+    with caplog.at_level("WARNING", logger="binseg.training.dataset"):
+        again = frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)
+    assert again == paths and [path.read_bytes() for path in again] == whole
+    assert sum("is damaged; rebuilding it" in record.message for record in caplog.records) == 3
+    caplog.clear()
+    frames.prepare_frames(sources, PREPROCESS, tmp_path, progress=False)  # whole entries are reused silently
+    assert not caplog.records
+    dataset = frames.FrameDataset(again)
+    assert dataset[0][0].shape == (1, 64, 64)

@@ -1,16 +1,19 @@
 """Auto-labelling of whole scans and the labelled dataset it writes (the project layout of
 binseg.io.layout, label_source "auto"), so `binseg train` reads it unchanged, alone or mixed.
 
-EmptyReference + filled scans (points (H, W, 3) or (N, 3), metres, world frame) -> dataset folder.
+EmptyReference + filled scans (io.layout.Scan: points (H, W, 3) or (N, 3), metres, world frame; name = where
+the scan came from, kept in scan.json as "input") -> dataset folder.
 """
 
 from __future__ import annotations
 
+import glob
 import logging
 import os
+import re
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
@@ -28,26 +31,6 @@ from binseg.io.layout import Scan, dataset_json_path, scan_dir, write_dataset_in
 from binseg.types import IGNORE
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, eq=False)
-class InputScan:
-    """A filled (or empty) scan as read from a file or a dataset.
-
-    name : where it came from (file path, or dataset/scans/NNNNNN), for messages and scan.json.
-    points : (H, W, 3) organized or (N, 3) float32 — metres, world frame, z up; NaN = no return.
-    labels : same leading shape uint8, the input's own labels (e.g. the simulator's truth) or None.
-    meta : the input's scan.json (camera, poses) or {}.
-    """
-
-    name: str
-    points: np.ndarray
-    labels: np.ndarray | None = None
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def flat_points(self) -> np.ndarray:
-        return self.points.reshape(-1, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,7 +75,7 @@ def label_agreement(predicted: np.ndarray, truth: np.ndarray) -> dict:
     return {"mean_iou": mean_iou(confusion), "background_iou": float(ious[0]), "workpiece_iou": float(ious[1])}
 
 
-def _scan_meta(scan: InputScan, labels: AutoLabels, config: AutolabelConfig) -> dict:
+def _scan_meta(scan: Scan, labels: AutoLabels, config: AutolabelConfig) -> dict:
     meta = {key: value for key, value in scan.meta.items() if key not in ("label_source", "autolabel")}
     meta.update({"label_source": "auto", "source": scan.meta.get("source", "real"), "bin_id": config.bin_id,
                  "input": scan.name})
@@ -109,7 +92,7 @@ def _scan_meta(scan: InputScan, labels: AutoLabels, config: AutolabelConfig) -> 
     return meta
 
 
-def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: Iterable[InputScan], *,
+def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: Iterable[Scan], *,
                             config: AutolabelConfig, preprocess: PreprocessConfig, num_scans: int | None = None,
                             info: dict | None = None, overwrite: bool = False) -> dict:
     """Label every filled scan and write the dataset to out; returns a summary dict.
@@ -127,7 +110,8 @@ def write_autolabel_dataset(out: Path, reference: EmptyReference, filled_scans: 
         raise InputError(f"--out {out} must be a binseg dataset or an empty folder to be overwritten, got a "
                          "folder of other files; choose another --out")
     out.parent.mkdir(parents=True, exist_ok=True)
-    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    _remove_stale_partials(out)
+    partial = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
     try:
         atomic_write_npz(empty_bin_cloud_path(partial, config.bin_id), points=reference.points)
         agreements, count, unreferenced = [], 0, []
@@ -173,3 +157,30 @@ def _replace_folder(partial: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(partial, out)
+
+
+def _remove_stale_partials(out: Path) -> None:
+    """Remove the hidden work folders (.<name>.partial-<pid>-*, .<name>.old-<pid>) that an earlier run into the
+    same out left when it was killed (kill -9, power loss): their process is gone. A folder of a run still
+    going (its pid alive) is left alone; one without a pid comes from an older binseg and is stale too."""
+    for folder in out.parent.glob(f".{glob.escape(out.name)}.*"):
+        match = re.fullmatch(rf"\.{re.escape(out.name)}\.(?:partial-(\d+)?.*|old-(\d+))", folder.name)
+        if match is None or not folder.is_dir():
+            continue
+        pid = match.group(1) or match.group(2)
+        if pid is not None and _is_running(int(pid)):
+            continue
+        logger.info("removing %s, left by an interrupted run", folder)
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _is_running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # another user's process, or not a pid at all: leave the folder alone
+    return True

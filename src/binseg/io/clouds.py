@@ -14,6 +14,7 @@ import numpy as np
 
 from binseg._checks import InputError, check_depth_image
 from binseg.io.atomic import atomic_write_bytes
+from binseg.io.npz import DAMAGED_FILE_ERRORS, read_npz
 from binseg.io.camera import Intrinsics, check_transform, depth_to_points, read_extrinsics, read_intrinsics
 from binseg.types import UNITS, PointCloud
 
@@ -60,15 +61,22 @@ def _check_ply_complete(path: Path) -> None:
         head = file.read(65536)
     end = head.find(b"end_header")
     if not head.startswith(b"ply") or end < 0:
-        raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header")
+        raise InputError(f"{path} is not a PLY file: it has no 'ply ... end_header' header; give a PLY file, "
+                         "or name the file after its real format")
     body_start = head.index(b"\n", end) + 1
     header = head[:end].decode("latin-1").splitlines()
-    fmt = next((line.split()[1] for line in header if line.startswith("format")), "ascii")
+    fmt = next((line.split()[1] for line in header if line.startswith("format ") and len(line.split()) > 1), "ascii")
     elements: list[list] = []
     for line in header:
         fields = line.split()
         if fields[:1] == ["element"]:
+            if len(fields) != 3 or not fields[2].isdigit():
+                raise InputError(f"{path} has a damaged PLY header: '{line.strip()}' must read 'element <name> "
+                                 "<count>' with a whole-number count; re-export the file")
             elements.append([fields[1], int(fields[2]), 0])
+        elif fields[:1] == ["property"] and len(fields) < 3:
+            raise InputError(f"{path} has a damaged PLY header: '{line.strip()}' must read 'property <type> "
+                             "<name>'; re-export the file")
         elif fields[:1] == ["property"] and elements:
             elements[-1][2] = None if fields[1] == "list" or elements[-1][2] is None else \
                 elements[-1][2] + _PLY_SIZES.get(fields[1], 0)
@@ -80,7 +88,8 @@ def _check_ply_complete(path: Path) -> None:
         needed = sum(count for _, count, _ in elements)
         vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
         if lines < min(needed, vertices) or (lines < needed and elements[-1][0] == "vertex"):
-            raise InputError(f"{path} is truncated: it declares {needed} rows but holds {lines}")
+            raise InputError(f"{path} is truncated: it declares {needed} rows but holds {lines}; copy or "
+                             "export the file again")
         return
     expected = 0
     for name, count, row_size in elements:
@@ -88,7 +97,8 @@ def _check_ply_complete(path: Path) -> None:
             return  # list properties (faces): sizes vary, leave it to the reader
         expected += count * row_size
     if size < expected:
-        raise InputError(f"{path} is truncated: its header needs {expected} bytes of data but it holds {size}")
+        raise InputError(f"{path} is truncated: its header needs {expected} bytes of data but it holds {size}; "
+                         "copy or export the file again")
 
 
 def _header_text(path: Path, limit: int = 4096) -> str:
@@ -123,7 +133,8 @@ def _read_text(path: Path) -> np.ndarray:
         table = np.loadtxt(path, delimiter=delimiter, skiprows=int(has_header), ndmin=2, dtype=np.float64,
                            comments="#")
     except ValueError as error:
-        raise InputError(f"could not read {path} as an XYZ text table: {error}")
+        raise InputError(f"could not read {path} as an XYZ text table ({error}); give numeric x, y, z columns "
+                         "(one header line and # comments are allowed)") from None
     if table.size == 0:
         return np.zeros((0, 3), dtype=np.float32)
     if table.shape[1] < 3:
@@ -133,23 +144,20 @@ def _read_text(path: Path) -> np.ndarray:
 
 def _read_array_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(points or depth array, per-point labels or None); a dataset scan's cloud.npz carries labels."""
-    try:
-        if path.suffix.lower() == ".npy":
+    if path.suffix.lower() == ".npy":
+        try:
             return np.load(path, allow_pickle=False), None
-        with np.load(path, allow_pickle=False) as archive:
-            labels = archive["labels"] if "labels" in archive.files else None
-            for key in ("points", "xyz", "cloud", "depth"):
-                if key in archive.files:
-                    return archive[key], labels
-            if len(archive.files) == 1:
-                return archive[archive.files[0]], None
-            raise InputError(
-                f"{path} must hold an array named 'points' (or a single array), got {', '.join(archive.files)}"
-            )
-    except InputError:
-        raise
-    except (ValueError, OSError, EOFError) as error:
-        raise InputError(f"could not read {path}: the file is truncated or not a NumPy file ({error})")
+        except DAMAGED_FILE_ERRORS as error:
+            raise InputError(f"could not read {path}: the file is truncated or not a NumPy file ({error}); "
+                             "save the points again with numpy.save") from None
+    arrays = read_npz(path, what="point-cloud file", hint="save the points again with numpy.savez")
+    labels = arrays.get("labels")
+    for key in ("points", "xyz", "cloud", "depth"):
+        if key in arrays:
+            return arrays[key], labels
+    if len(arrays) == 1:
+        return next(iter(arrays.values())), None
+    raise InputError(f"{path} must hold an array named 'points' (or a single array), got {', '.join(arrays)}")
 
 
 def _read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
@@ -192,6 +200,9 @@ def read_cloud(
     if frame not in FRAMES:
         raise InputError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
     scale = _unit_scale(units)
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"--depth-scale must be a positive number of metres per count, got {depth_scale}; "
+                         "e.g. 0.001 for millimetre depth PNGs")
     suffix = path.suffix.lower()
     if suffix not in CLOUD_SUFFIXES:
         raise InputError(
@@ -199,7 +210,7 @@ def read_cloud(
             f"use one of {', '.join(CLOUD_SUFFIXES)}"
         )
     if path.stat().st_size == 0:
-        raise InputError(f"input cloud {path} is an empty file")
+        raise InputError(f"input cloud {path} is an empty file; give a point-cloud file that holds points")
     if isinstance(intrinsics, (str, os.PathLike)):
         intrinsics = read_intrinsics(intrinsics)
     is_depth_image = False
@@ -240,10 +251,11 @@ def read_cloud(
         missing = ~np.isfinite(points).all(axis=1) | (points == 0).all(axis=1)
         points[missing] = np.nan
     if len(points) == 0:
-        raise InputError(f"input cloud {path} has no points")
+        raise InputError(f"input cloud {path} has no points; give a scan that holds points")
     valid = np.isfinite(points).all(axis=1)
     if not valid.any():
-        raise InputError(f"input cloud {path} has no valid points: all {len(points)} are NaN, inf or zero")
+        raise InputError(f"input cloud {path} has no valid points: all {len(points)} are NaN, inf or zero; check "
+                         "the scan (a frame without returns?) and give one with measured points")
 
     if extrinsics is not None and not isinstance(extrinsics, np.ndarray):
         extrinsics = read_extrinsics(extrinsics)
