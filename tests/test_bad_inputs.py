@@ -17,7 +17,6 @@ import pytest
 
 from binseg.cli import main
 
-SIMULATION_XFAIL = "simulation: fixed on the simrand branch"
 
 #: (id, command line, fragment of the message (regex)). {out} never exists before the case runs.
 CASES = [
@@ -135,6 +134,17 @@ CASES = [
     ("simulate-parts-negative", "simulate --out {out} --scans 1 --parts -1", r"parts"),
     ("simulate-workers-zero", "simulate --out {out} --scans 1 --workers 0", r"workers"),
     ("simulate-no-out", "simulate --scans 1", r"--out"),
+    # --- cell: the bin interior from empty-bin scans ---------------------------------------------------------
+    ("cell-missing-empty-scan", "cell --empty {tmp}/missing.ply --out {out}/cell.json", r"missing\.ply"),
+    ("cell-no-empty-scan", "cell --out {out}/cell.json", r"--empty"),
+    ("cell-all-nan", "cell --empty {nan_npy} --out {out}/cell.json", r"NaN"),
+    ("cell-unknown-suffix", "cell --empty {obj} --out {out}/cell.json", r"unknown point-cloud file type"),
+    ("segment-cell-missing", "segment {cloud} --cell {tmp}/none.json --out {out}", r"none\.json"),
+    ("segment-cell-not-json", "segment {cloud} --cell {obj} --out {out}", r"cell"),
+    # --- pose: CAD files and scans ---------------------------------------------------------------------------
+    ("pose-missing-cad", "pose {cloud} --workpiece {tmp}/part.stl --out {out}", r"part\.stl"),
+    ("pose-cad-not-a-mesh", "pose {cloud} --workpiece {csv_words} --out {out}", r"CAD|mesh|workpiece"),
+    ("pose-missing-scan", "pose {tmp}/missing.ply --workpiece {tmp}/part.stl --out {out}", r"missing\.ply|part\.stl"),
     ("preview-missing", "preview {tmp}/nodata --out {out}/p.png", r"nodata"),
     ("preview-not-a-dataset", "preview {tmp}/nothing --out {out}/p.png", r"no dataset\.json"),
     ("preview-truncated-scan", "preview {dataset_cut} --out {out}/p.png", r"cloud\.npz is damaged or truncated"),
@@ -143,7 +153,6 @@ CASES = [
 
 #: Cases whose fix belongs to another branch or area: {reason: ids}.
 XFAIL = {
-    SIMULATION_XFAIL: {"simulate-scans-per-scene-negative", "simulate-resolution-zero", "simulate-parts-negative"},
     "network/export.py (not this branch's area): an unreadable ONNX file's message says what is wrong but not "
     "what to do": {"segment-garbage-onnx"},
 }

@@ -4,6 +4,7 @@ data only: torch's weights-only unpickler, and an error message of our own."""
 from __future__ import annotations
 
 import pickle
+import warnings
 from pathlib import Path
 
 from binseg._checks import InputError
@@ -19,7 +20,9 @@ def load_plain_torch_file(path: Path, *, what: str, kind: str = "torch file", hi
     import torch
 
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about foreign pickle protocols; the refusal below says it all
+            warnings.simplefilter("ignore", UserWarning)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         reason = "it holds Python objects beyond tensors and plain data, which binseg never loads as they can run code"
     except Exception as error:  # torch raises RuntimeError, EOFError, OSError... for damaged or foreign bytes
