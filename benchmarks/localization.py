@@ -1,19 +1,32 @@
-"""Bin detection: time per scan at 300k and 3M points, and accuracy on varied procedural scenes.
+"""Bin detection: time per scan at 300k and 3M points, and accuracy on varied procedural scenes and on
+randomized simulated scans.
 
-    PYTHONPATH=src python benchmarks/localization.py [--scenes 30]
+    PYTHONPATH=src python benchmarks/localization.py [--scenes 30] [--sim 40 [--sim-cache DIR]] [--no-timing]
 
-Accuracy: floor plane within 1 degree and 5 mm, interior outline (rim level) within 1 cm (symmetric
-Hausdorff distance to the truth), on random_tote_scene(seed) for seeds 0..scenes-1."""
+Accuracy: floor plane within 1 degree and 5 mm (over the rim outline), interior outline (rim level)
+within 1 cm (symmetric Hausdorff distance to the truth), and the right kind (bin / flat surface; a flat
+surface is judged on its plane only).
+--scenes: random_tote_scene(seed), seeds 0..scenes-1 (binseg.localization.scenes).
+--sim N: N randomized simulator scans (binseg.simulation, randomize=True, random parts, 320 x 320,
+  4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
+  "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
 from binseg.localization import detect_bin
 from binseg.localization.scenes import ToteScene, bin_truth, make_tote_scene, outline_distance, plane_errors, random_tote_scene
+
+#: Seeds of the simulated benchmark scenes; the tests use other seeds.
+SIM_SEED = 9000
+SIM_RESOLUTION = 320
+SIM_SCANS_PER_SCENE = 4
 
 
 def _resample(points: np.ndarray, num: int, rng) -> np.ndarray:
@@ -21,36 +34,98 @@ def _resample(points: np.ndarray, num: int, rng) -> np.ndarray:
     return (points[index] + rng.normal(0, 0.0003, (num, 3))).astype(np.float32)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--scenes", type=int, default=30)
-    parser.add_argument("--repeats", type=int, default=7)
-    args = parser.parse_args()
+def judge(detection, truth: dict) -> tuple[bool, float, float, float]:
+    """(within thresholds, floor angle deg, floor height error m, outline distance m) of a detection
+    against a truth record (bin_truth layout, numpy or lists)."""
+    rim = np.asarray(truth["inner_rim_polygon_xy"] if truth["inner_rim_polygon_xy"] is not None else np.zeros((1, 2)))
+    angle, height = plane_errors(detection.floor_plane, np.asarray(truth["floor_plane"]), rim)
+    if truth["kind"] != "bin":
+        return (detection.kind == "flat_surface" and angle < 1 and height < 0.005), angle, height, 0.0
+    outline = outline_distance(detection.inner_polygon_xy, rim) if detection.is_bin else float("inf")
+    return (detection.is_bin and angle < 1 and height < 0.005 and outline < 0.01), angle, height, outline
+
+
+def simulated_scans(num: int, cache: Path | None):
+    """Yield (name, points (H, W, 3), truth dict, factors dict) for num randomized simulated scans."""
+    from binseg.simulation import simulate_scene
+    from binseg.simulation.truth import read_bin_truth
+
+    num_scenes = -(-num // SIM_SCANS_PER_SCENE)
+    count = 0
+    for scene in range(num_scenes):
+        path = None if cache is None else cache / f"scene_{SIM_SEED + scene}.npz"
+        if path is not None and path.exists():
+            with np.load(path) as stored:
+                clouds = list(stored["points"])
+            records = json.loads(path.with_suffix(".json").read_text())
+        else:
+            scans = simulate_scene(workpiece="random", seed=SIM_SEED + scene, resolution=SIM_RESOLUTION,
+                                   scans_per_scene=SIM_SCANS_PER_SCENE, views_per_fill=2, randomize=True)
+            clouds = [scan.points for scan in scans]
+            records = [{"bin_truth": scan.meta["bin_truth"], "factors": scan.meta.get("factors", {})} for scan in scans]
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(path, points=np.stack(clouds))
+                path.with_suffix(".json").write_text(json.dumps(records, default=float))
+        for index, (points, record) in enumerate(zip(clouds, records)):
+            if count == num:
+                return
+            count += 1
+            yield f"sim {SIM_SEED + scene}.{index}", points, read_bin_truth(record), record["factors"]
+
+
+def timing(repeats: int) -> None:
     rng = np.random.default_rng(0)
     base = make_tote_scene(ToteScene(spacing=0.002, num_parts=10, seed=1))
     for num in (300_000, 3_000_000):
         points = _resample(base, num, rng)
         detect_bin(points)
         times = []
-        for _ in range(args.repeats):
+        for _ in range(repeats):
             start = time.perf_counter()
             detection = detect_bin(points)
             times.append((time.perf_counter() - start) * 1e3)
         print(f"{num:>9,d} points: detect_bin median {np.median(times):.1f} ms (min {min(times):.1f}); "
               f"stages {detection.diagnostics['timings_ms']}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--scenes", type=int, default=30)
+    parser.add_argument("--sim", type=int, default=0, help="randomized simulated scans to judge")
+    parser.add_argument("--sim-cache", type=Path, default=None)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--no-timing", action="store_true")
+    parser.add_argument("--verbose", action="store_true")
+    args = parser.parse_args()
+    if not args.no_timing:
+        timing(args.repeats)
     passed = 0
     for seed in range(args.scenes):
         scene = random_tote_scene(seed)
         detection = detect_bin(make_tote_scene(scene))
-        truth = bin_truth(scene)
-        rim = np.asarray(truth["inner_rim_polygon_xy"])
-        angle, height = plane_errors(detection.floor_plane, np.asarray(truth["floor_plane"]), rim)
-        outline = outline_distance(detection.inner_polygon_xy, rim) if detection.is_bin else float("inf")
-        ok = detection.is_bin and angle < 1 and height < 0.005 and outline < 0.01
+        ok, angle, height, outline = judge(detection, bin_truth(scene))
         passed += ok
         print(f"scene {seed:3d}: {detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
               f"outline {outline * 1e3:6.1f} mm {'ok' if ok else 'FAIL'}")
-    print(f"{passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})")
+    if args.scenes:
+        print(f"procedural: {passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})")
+    if args.sim:
+        passed, times = 0, []
+        for name, points, truth, factors in simulated_scans(args.sim, args.sim_cache):
+            start = time.perf_counter()
+            detection = detect_bin(points)
+            times.append((time.perf_counter() - start) * 1e3)
+            ok, angle, height, outline = judge(detection, truth)
+            passed += ok
+            line = (f"{name}: {truth['kind'][:4]}->{detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
+                    f"outline {outline * 1e3:6.1f} mm {'ok' if ok else 'FAIL'}  {times[-1]:.0f} ms")
+            if args.verbose:
+                line += "  " + " ".join(f"{k}={factors[k]}" for k in ("bin_style", "sensor", "support", "tilt_deg")
+                                         if k in factors)
+            print(line)
+        print(f"simulated: {passed} of {len(times)} scans within 1 deg / 5 mm / 1 cm ({passed / len(times):.0%}), "
+              f"detect_bin median {np.median(times):.1f} ms per {SIM_RESOLUTION} x {SIM_RESOLUTION} scan")
 
 
 if __name__ == "__main__":
