@@ -164,3 +164,33 @@ def test_cell_command_end_to_end(tmp_path, tote_points, capsys):
     assert overlay.stat().st_size > 1000
     assert "bin interior" in capsys.readouterr().out
     assert main(["cell", "--empty", str(tmp_path / "none.npy"), "--out", str(out)]) == 2
+
+
+def test_randomized_simulated_tray_matches_its_recorded_truth():
+    """A randomized simulated scan (a tray with 3 random parts, 192 x 192) against the exact "bin_truth"
+    the simulator records. benchmarks/localization.py --sim gives the share over many such scans."""
+    pytest.importorskip("pybullet")
+    from binseg.simulation import simulate_scene
+    from binseg.simulation.truth import read_bin_truth
+
+    scan = simulate_scene(num_parts=3, workpiece="random", seed=3, resolution=192, scans_per_scene=1, randomize=True)[0]
+    truth = read_bin_truth(scan)
+    detection = detect_bin(scan.points)
+    angle, height = plane_errors(detection.floor_plane, truth["floor_plane"], truth["inner_rim_polygon_xy"])
+    assert detection.kind == truth["kind"] == "bin"
+    assert angle < 1.0 and height < 0.005
+    assert outline_distance(detection.inner_polygon_xy, truth["inner_rim_polygon_xy"]) < 0.01
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_real_bin_filling_the_view_is_found_around_its_parts(phoxi_dir, index):
+    """The real PhoXi bins fill the view and parts cover much of the floor: the interior must hold the
+    labelled parts (segmask) and the floor must be level with the lowest labelled background."""
+    from binseg.io.layout import read_phoxi_scans
+
+    scan = read_phoxi_scans(phoxi_dir)[index]
+    detection = detect_bin(scan.points)
+    assert detection.kind == "bin"
+    inside = detection.interior_mask(scan.points, tolerance=0.01)
+    assert inside[scan.labels == 1].mean() > 0.95
+    assert detection.diagnostics["floor_tilt_deg"] < 2.0

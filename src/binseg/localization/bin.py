@@ -214,11 +214,35 @@ def _plane_height_image(image: _HeightImage, plane: np.ndarray) -> np.ndarray:
 
 # --- the spill search -----------------------------------------------------------------------------------
 
-def _flood(passable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """4-connected labels of passable cells, and the labels that reach the image edge."""
+def _border(shape: tuple[int, int]) -> np.ndarray:
+    border = np.zeros(shape, dtype=bool)
+    border[0], border[-1], border[:, 0], border[:, -1] = True, True, True, True
+    return border
+
+
+def _flood(passable: np.ndarray, exits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """4-connected labels of passable cells, and the labels that reach an exit cell (default: the image
+    edge)."""
     _, labels = cv2.connectedComponents(passable.view(np.uint8), connectivity=4)
-    edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    edge = labels[exits] if exits is not None else np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
     return labels, np.unique(edge[edge > 0])
+
+
+def _closed_border(above: np.ndarray, *, min_wall_height: float) -> np.ndarray:
+    """(rows, cols) bool: the stretches of each side of the view that lie between the outermost wall cells
+    (>= min_wall_height above the plane) on that side. A bin that fills the view leaves it through its
+    walls, a few cm above the floor: between two walls that leave the view, the border closes the
+    interior instead of opening it. Stretches with no wall on either end stay open."""
+    closed = np.zeros(above.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        wall = above >= min_wall_height
+    for index in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
+        hits = np.flatnonzero(wall[index])
+        if len(hits) >= 2:
+            line = closed[index]
+            line[hits[0]:hits[-1] + 1] = True
+            closed[index] = line
+    return closed
 
 
 def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03) -> np.ndarray:
@@ -233,22 +257,25 @@ def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03
     return ndimage.binary_dilation(np.isin(labels, edge), iterations=radius) & missing
 
 
-def _reaches_edge(above: np.ndarray, outside: np.ndarray, level: float, seed: np.ndarray) -> bool:
+def _reaches_edge(above: np.ndarray, outside: np.ndarray, level: float, seed: np.ndarray,
+                  exits: np.ndarray | None = None) -> bool:
     with np.errstate(invalid="ignore"):
         passable = (above < level) | outside
-    labels, edge = _flood(passable)
+    labels, edge = _flood(passable, exits)
     return bool(np.isin(labels[seed], edge).any())
 
 
-def _spill_level(above: np.ndarray, outside: np.ndarray, seed: np.ndarray, *, low: float, resolution: float) -> float:
-    """Lowest level (metres above the plane) at which a flood from the seed cells reaches the image edge;
-    `low` when it already does there. Binary search: reaching the edge only grows with the level."""
-    if _reaches_edge(above, outside, low, seed):
+def _spill_level(above: np.ndarray, outside: np.ndarray, seed: np.ndarray, *, low: float, resolution: float,
+                 exits: np.ndarray | None = None) -> float:
+    """Lowest level (metres above the plane) at which a flood from the seed cells reaches an exit (the
+    image edge by default); `low` when it already does there. Binary search: reaching an exit only grows
+    with the level."""
+    if _reaches_edge(above, outside, low, seed, exits):
         return low
     high = float(np.nanmax(above)) + resolution
     while high - low > resolution:
         middle = 0.5 * (low + high)
-        if _reaches_edge(above, outside, middle, seed):
+        if _reaches_edge(above, outside, middle, seed, exits):
             high = middle
         else:
             low = middle
@@ -302,6 +329,7 @@ class _Candidate:
     spill: float
     interior: np.ndarray
     floor_cells: int
+    closed_border: bool = False
 
 
 def _check_points(points) -> np.ndarray:
@@ -351,6 +379,8 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     centres = image.centres()
     flat_xyz = np.column_stack([centres[is_flat], height[is_flat]])
     min_cells = max(30, int(min_area / pixel ** 2 / 10))
+    options = dict(plane_tolerance=plane_tolerance, min_wall_height=min_wall_height, min_area=min_area,
+                   rim_margin=rim_margin, min_cells=min_cells)
     planes = upward_planes(flat_xyz, threshold=plane_tolerance, min_inliers=min_cells, seed=seed)
     timings["planes"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     if not planes:
@@ -358,10 +388,42 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                          "is the cloud z-up (see --frame/--extrinsics)?")
 
     outside = _unseen_outside(height, pixel)
-    candidates: list[_Candidate] = []
-    num_evaluated = 0
+    candidates, num_evaluated = _enclosures(image, planes, is_flat, outside, close_border=False, **options)
+    # A bin that fills the view leaves it through its walls, and its floor may reach the view's edge:
+    # no flood is enclosed, or only a pocket of it. The wall band and the view's edge bound it instead.
+    banded = _band_enclosures(image, planes, is_flat, outside, **options)
+    best_open = max((c.floor_cells for c in candidates), default=0)
+    candidates += [c for c in banded if c.floor_cells > 1.5 * best_open]
+    timings["enclosures"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+
+    if candidates:
+        best = max(candidates, key=lambda c: c.floor_cells)
+        detection = _bin_detection(image, planes, best, outside, min_wall_height=min_wall_height,
+                                   plane_tolerance=plane_tolerance,
+                                   rim_margin=rim_margin, roi_margin=roi_margin)
+    else:
+        detection = _flat_detection(image, planes, is_flat, plane_tolerance=plane_tolerance, roi_margin=roi_margin)
+    timings["outline"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+    diagnostics = {**detection.diagnostics, "num_points_used": int(len(sample)), "pixel_size": pixel,
+                   "extent": [round(v, 4) for v in extent], "num_planes": len(planes),
+                   "num_floor_candidates": num_evaluated, "num_bin_candidates": len(candidates),
+                   "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
+    object.__setattr__(detection, "diagnostics", diagnostics)
+    return detection
+
+
+def _enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *, close_border: bool,
+                plane_tolerance: float, min_wall_height: float, min_area: float, rim_margin: float,
+                min_cells: int) -> tuple[list[_Candidate], int]:
+    """Candidate bin interiors: for each upward plane, its two largest patches of inlier cells whose
+    flood spills at least min_wall_height above it. close_border: the view's sides close the interior
+    between walls that leave the view (_closed_border)."""
+    pixel = image.grid.pixel_size
+    border = _border(image.height.shape)
+    candidates, num_evaluated = [], 0
     for index, (plane, _) in enumerate(planes):
         above = _plane_height_image(image, plane)
+        exits = border & ~_closed_border(above, min_wall_height=min_wall_height) if close_border else None
         with np.errstate(invalid="ignore"):
             inlier = is_flat & (np.abs(above) < plane_tolerance)
         num, labels = cv2.connectedComponents(inlier.view(np.uint8), connectivity=4)
@@ -373,29 +435,66 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                 break
             seed_cells = labels == label
             num_evaluated += 1
-            spill = _spill_level(above, outside, seed_cells, low=plane_tolerance, resolution=0.002)
+            spill = _spill_level(above, outside, seed_cells, low=plane_tolerance, resolution=0.002, exits=exits)
             if spill < min_wall_height:
                 continue
             interior = _flooded_region(above, spill - rim_margin, seed_cells)
             if interior.sum() * pixel ** 2 < min_area:
                 continue
             floor_cells = int((inlier & interior).sum())
-            candidates.append(_Candidate(plane, index, seed_cells, spill, interior, floor_cells))
-    timings["enclosures"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+            candidates.append(_Candidate(plane, index, seed_cells, spill, interior, floor_cells, close_border))
+    return candidates, num_evaluated
 
-    if candidates:
-        best = max(candidates, key=lambda c: c.floor_cells)
-        detection = _bin_detection(image, planes, best, outside, plane_tolerance=plane_tolerance,
-                                   rim_margin=rim_margin, roi_margin=roi_margin)
-    else:
-        detection = _flat_detection(image, planes, is_flat, plane_tolerance=plane_tolerance, roi_margin=roi_margin)
-    timings["outline"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
-    diagnostics = {**detection.diagnostics, "num_points_used": int(len(sample)), "pixel_size": pixel,
-                   "extent": [round(v, 4) for v in extent], "num_planes": len(planes),
-                   "num_floor_candidates": num_evaluated, "num_bin_candidates": len(candidates),
-                   "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
-    object.__setattr__(detection, "diagnostics", diagnostics)
-    return detection
+
+#: Least share of a banded interior's outer boundary that is wall band (the rest: the view's edge).
+MIN_BAND_SHARE = 0.5
+#: Most share of a banded interior's measured cells that may lie below its floor plane.
+MAX_BELOW_SHARE = 0.05
+
+
+def _band_enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *,
+                     plane_tolerance: float, min_wall_height: float, min_area: float, rim_margin: float,
+                     min_cells: int) -> list[_Candidate]:
+    """Interiors bounded by a wall band and the view's edge: for each upward plane, the band is the
+    measured cells at least min_wall_height above it; the interior is the union of the band-free regions
+    holding at least min_cells of the plane's inlier cells, holes (parts) filled, kept when the band
+    makes at least MIN_BAND_SHARE of its outer boundary (a table reaches the view's edge all round;
+    parts on it are holes, not boundary)."""
+    pixel = image.grid.pixel_size
+    measured = np.isfinite(image.height)
+    found = []
+    for index, (plane, _) in enumerate(planes):
+        above = _plane_height_image(image, plane)
+        with np.errstate(invalid="ignore"):
+            band = measured & (above >= min_wall_height)
+            inlier = is_flat & (np.abs(above) < plane_tolerance)
+        free = measured & ~band
+        labels, _ = _flood(free)
+        counts = np.bincount(labels[inlier], minlength=labels.max() + 1)
+        counts[0] = 0
+        keep = np.flatnonzero(counts >= min_cells)
+        if not len(keep):
+            continue
+        region = ndimage.binary_fill_holes(np.isin(labels, keep))
+        if region.sum() * pixel ** 2 < min_area:
+            continue
+        # A floor is the lowest surface inside: a part's top (or a tilted plane across parts) has
+        # measured cells below it.
+        with np.errstate(invalid="ignore"):
+            below = int((region & (above < -2 * plane_tolerance)).sum())
+        if below > MAX_BELOW_SHARE * int((region & measured).sum()):
+            continue
+        # The ring around it is wall band or missing data; missing data beyond the view (`outside`) is an
+        # open side, a shadow beside a wall or part is neither.
+        ring = ndimage.binary_dilation(region, iterations=1, border_value=0) & ~region
+        on_edge = int(region[0].sum() + region[-1].sum() + region[:, 0].sum() + region[:, -1].sum())
+        band_ring = int((ring & band).sum())
+        share = band_ring / max(band_ring + int((ring & outside).sum()) + on_edge, 1)
+        if share < MIN_BAND_SHARE:
+            continue
+        wall = float(np.nanmedian(above[ring & band]))
+        found.append(_Candidate(plane, index, region & inlier, wall, region, int((inlier & region).sum()), True))
+    return found
 
 
 def _refit_floor(image: _HeightImage, plane: np.ndarray, interior: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
@@ -430,17 +529,21 @@ def _support_plane(planes, floor_index: int, floor_plane: np.ndarray, interior: 
     return best
 
 
-def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.ndarray, *, plane_tolerance: float,
+def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.ndarray, *, min_wall_height: float,
+                   plane_tolerance: float,
                    rim_margin: float, roi_margin: float) -> BinDetection:
     grid = image.grid
     plane, floor_rms = _refit_floor(image, best.plane, best.interior, plane_tolerance)
     above = _plane_height_image(image, plane)
     # The flood leaves over the lowest path across the rim, which noise lifts by a few sigma: take the
     # outline far enough below the spill level that noisy rim cells stay out.
-    spill = _spill_level(above, outside, best.seed, low=plane_tolerance, resolution=0.001)
     margin = rim_margin + 4.0 * floor_rms
-    interior = _flooded_region(above, spill - margin, best.seed)
-    best = replace(best, spill=spill, interior=interior)
+    if best.closed_border:
+        spill = best.spill
+    else:
+        spill = _spill_level(above, outside, best.seed, low=plane_tolerance, resolution=0.001)
+        interior = _flooded_region(above, spill - margin, best.seed)
+        best = replace(best, spill=spill, interior=interior)
     inner = _mask_outline(best.interior, grid)
     with np.errstate(invalid="ignore"):
         floor_cells = best.interior & (np.abs(above) < plane_tolerance)
@@ -464,7 +567,7 @@ def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.nd
                    "open_edge_cells": int(open_edge.sum()), "touches_view_edge": touches_view_edge,
                    "interior_area_m2": round(abs(polygon_area(inner)), 5),
                    "floor_cells": best.floor_cells, "plane_candidate": best.plane_index,
-                   "outline_level": round(spill - margin, 4)}
+                   "outline_level": round(spill - margin, 4), "closed_border": best.closed_border}
     return BinDetection(kind="bin", floor_plane=plane, support_plane=support, inner_polygon_xy=inner,
                         floor_polygon_xy=floor_polygon, rim_z=rim_z, floor_z=floor_z,
                         roi=_roi(inner, roi_margin), confidence=confidence, diagnostics=diagnostics)
