@@ -8,7 +8,7 @@ within 1 cm (symmetric Hausdorff distance to the truth), and the right kind (bin
 surface is judged on its plane only).
 --scenes: random_tote_scene(seed), seeds 0..scenes-1 (binseg.localization.scenes).
 --sim N: N randomized simulator scans (binseg.simulation, randomize=True, random parts, 320 x 320,
-  4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
+  (--sim-resolution) 4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
   "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns."""
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ def judge(detection, truth: dict) -> tuple[bool, float, float, float]:
     return (detection.is_bin and angle < 1 and height < 0.005 and outline < 0.01), angle, height, outline
 
 
-def simulated_scans(num: int, cache: Path | None):
+def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTION):
     """Yield (name, points (H, W, 3), truth dict, factors dict) for num randomized simulated scans."""
     from binseg.simulation import simulate_scene
     from binseg.simulation.truth import read_bin_truth
@@ -53,13 +53,13 @@ def simulated_scans(num: int, cache: Path | None):
     num_scenes = -(-num // SIM_SCANS_PER_SCENE)
     count = 0
     for scene in range(num_scenes):
-        path = None if cache is None else cache / f"scene_{SIM_SEED + scene}.npz"
+        path = None if cache is None else cache / f"scene_{SIM_SEED + scene}_{resolution}.npz"
         if path is not None and path.exists():
             with np.load(path) as stored:
                 clouds = list(stored["points"])
             records = json.loads(path.with_suffix(".json").read_text())
         else:
-            scans = simulate_scene(workpiece="random", seed=SIM_SEED + scene, resolution=SIM_RESOLUTION,
+            scans = simulate_scene(workpiece="random", seed=SIM_SEED + scene, resolution=resolution,
                                    scans_per_scene=SIM_SCANS_PER_SCENE, views_per_fill=2, randomize=True)
             clouds = [scan.points for scan in scans]
             records = [{"bin_truth": scan.meta["bin_truth"], "factors": scan.meta.get("factors", {})} for scan in scans]
@@ -94,6 +94,7 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=30)
     parser.add_argument("--sim", type=int, default=0, help="randomized simulated scans to judge")
     parser.add_argument("--sim-cache", type=Path, default=None)
+    parser.add_argument("--sim-resolution", type=int, default=SIM_RESOLUTION)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-timing", action="store_true")
     parser.add_argument("--verbose", action="store_true")
@@ -112,7 +113,7 @@ def main() -> None:
         print(f"procedural: {passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})")
     if args.sim:
         passed, times = 0, []
-        for name, points, truth, factors in simulated_scans(args.sim, args.sim_cache):
+        for name, points, truth, factors in simulated_scans(args.sim, args.sim_cache, args.sim_resolution):
             start = time.perf_counter()
             detection = detect_bin(points)
             times.append((time.perf_counter() - start) * 1e3)
@@ -125,7 +126,7 @@ def main() -> None:
                                          if k in factors)
             print(line)
         print(f"simulated: {passed} of {len(times)} scans within 1 deg / 5 mm / 1 cm ({passed / len(times):.0%}), "
-              f"detect_bin median {np.median(times):.1f} ms per {SIM_RESOLUTION} x {SIM_RESOLUTION} scan")
+              f"detect_bin median {np.median(times):.1f} ms per {args.sim_resolution} x {args.sim_resolution} scan")
 
 
 if __name__ == "__main__":

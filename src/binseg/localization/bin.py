@@ -314,6 +314,64 @@ def _mask_outline(mask: np.ndarray, grid: Grid) -> np.ndarray:
     return polygon[::-1] if polygon_area(polygon) < 0 else polygon
 
 
+#: Points per cell of the fine height image that places the outline; cells no smaller than this, metres.
+FINE_POINTS_PER_CELL = 1.5
+MIN_FINE_PIXEL = 0.002
+#: Most points the fine image reads (the roi of the interior, evenly strided).
+MAX_FINE_POINTS = 150_000
+
+
+def _refine_interior(points: np.ndarray, coarse: Grid, interior: np.ndarray, plane: np.ndarray,
+                     level: float) -> tuple[np.ndarray, Grid] | None:
+    """The interior redone on a fine height image of the points near the coarse one, so that the outline
+    is not limited by the coarse cell: the fine cells lower than `level` above the plane, within one
+    coarse cell of the coarse interior and connected to its core, holes filled. None when the points are
+    too sparse for a finer image."""
+    pixel = coarse.pixel_size
+    polygon = _mask_outline(interior, coarse)
+    low, high = polygon.min(axis=0) - 2 * pixel, polygon.max(axis=0) + 2 * pixel
+    flat = points.reshape(-1, 3)
+    flat = flat[:: max(1, len(flat) // (4 * MAX_FINE_POINTS))]
+    with np.errstate(invalid="ignore"):
+        near = ((flat[:, 0] >= low[0]) & (flat[:, 0] <= high[0]) & (flat[:, 1] >= low[1]) & (flat[:, 1] <= high[1])
+                & np.isfinite(flat[:, 2]))
+    near_points = flat[near][:: max(1, int(near.sum()) // MAX_FINE_POINTS)].astype(np.float64)
+    if len(near_points) < 100:
+        return None
+    fine_pixel = max(MIN_FINE_PIXEL, float(np.sqrt(np.prod(high - low) / len(near_points) * FINE_POINTS_PER_CELL)))
+    if fine_pixel > 0.75 * pixel:
+        return None
+    shape = (int(np.ceil((high[1] - low[1]) / fine_pixel)) + 1, int(np.ceil((high[0] - low[0]) / fine_pixel)) + 1)
+    grid = Grid(origin_xy=(low[0] + fine_pixel / 2, low[1] + fine_pixel / 2), pixel_size=fine_pixel, shape=shape)
+    cell = grid.cells_of(near_points)
+    height = np.full(grid.num_cells, -np.inf)
+    np.maximum.at(height, cell[cell >= 0], near_points[cell >= 0, 2])
+    height = _drop_spikes(np.where(np.isfinite(height), height, np.nan).reshape(shape))
+    # Cells a sparse sampling left empty take their highest neighbour: a gap between two rim points
+    # must not let the flood out.
+    missing = ~np.isfinite(height)
+    dilated = cv2.dilate(np.where(missing, -np.inf, height).astype(np.float32), np.ones((3, 3), np.uint8))
+    height = np.where(missing & np.isfinite(dilated), dilated, height)
+    x, y = grid.cell_centres()
+    centres = np.stack(np.meshgrid(x, y), axis=-1)
+    above = centres[..., 0] * plane[0] + centres[..., 1] * plane[1] + height * plane[2] + plane[3]
+    coarse_cell = coarse.cells_of(centres.reshape(-1, 2)).reshape(shape)
+    grown = ndimage.binary_dilation(interior).ravel()
+    core = ndimage.binary_erosion(interior, iterations=2).ravel()
+    if not core.any():
+        core = interior.ravel()
+    allowed = (coarse_cell >= 0) & grown[np.maximum(coarse_cell, 0)]
+    seed = (coarse_cell >= 0) & core[np.maximum(coarse_cell, 0)]
+    with np.errstate(invalid="ignore"):
+        passable = allowed & (above < level)
+    labels, _ = _flood(passable)
+    seed_labels = np.unique(labels[seed & passable])
+    region = np.isin(labels, seed_labels[seed_labels > 0])
+    if not region.any():
+        return None
+    return ndimage.binary_fill_holes(region), grid
+
+
 def _roi(polygon: np.ndarray, margin: float) -> tuple[float, float, float, float]:
     low, high = polygon.min(axis=0) - margin, polygon.max(axis=0) + margin
     return float(low[0]), float(high[0]), float(low[1]), float(high[1])
@@ -399,7 +457,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     if candidates:
         best = max(candidates, key=lambda c: c.floor_cells)
         detection = _bin_detection(image, planes, best, outside, min_wall_height=min_wall_height,
-                                   plane_tolerance=plane_tolerance,
+                                   plane_tolerance=plane_tolerance, points=points,
                                    rim_margin=rim_margin, roi_margin=roi_margin)
     else:
         detection = _flat_detection(image, planes, is_flat, plane_tolerance=plane_tolerance, roi_margin=roi_margin)
@@ -530,7 +588,7 @@ def _support_plane(planes, floor_index: int, floor_plane: np.ndarray, interior: 
 
 
 def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.ndarray, *, min_wall_height: float,
-                   plane_tolerance: float,
+                   plane_tolerance: float, points: np.ndarray | None = None,
                    rim_margin: float, roi_margin: float) -> BinDetection:
     grid = image.grid
     plane, floor_rms = _refit_floor(image, best.plane, best.interior, plane_tolerance)
@@ -544,7 +602,9 @@ def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.nd
         spill = _spill_level(above, outside, best.seed, low=plane_tolerance, resolution=0.001)
         interior = _flooded_region(above, spill - margin, best.seed)
         best = replace(best, spill=spill, interior=interior)
-    inner = _mask_outline(best.interior, grid)
+    level = min_wall_height if best.closed_border else spill - margin
+    refined = _refine_interior(points, grid, best.interior, plane, level) if points is not None else None
+    inner = _mask_outline(*refined) if refined is not None else _mask_outline(best.interior, grid)
     with np.errstate(invalid="ignore"):
         floor_cells = best.interior & (np.abs(above) < plane_tolerance)
     floor_cells = ndimage.binary_opening(floor_cells) if ndimage.binary_opening(floor_cells).sum() >= 3 else floor_cells
