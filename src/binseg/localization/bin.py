@@ -208,8 +208,9 @@ def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg
 
 
 def _plane_height_image(image: _HeightImage, plane: np.ndarray) -> np.ndarray:
-    centres = image.centres()
-    return (centres[..., 0] * plane[0] + centres[..., 1] * plane[1] + image.height * plane[2] + plane[3])
+    x, y = image.grid.cell_centres()
+    # Broadcast the column and row coordinates: no (rows, cols, 2) array per plane.
+    return (x[None, :] * plane[0] + y[:, None] * plane[1]) + image.height * plane[2] + plane[3]
 
 
 # --- the spill search -----------------------------------------------------------------------------------
