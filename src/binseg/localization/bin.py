@@ -215,35 +215,11 @@ def _plane_height_image(image: _HeightImage, plane: np.ndarray) -> np.ndarray:
 
 # --- the spill search -----------------------------------------------------------------------------------
 
-def _border(shape: tuple[int, int]) -> np.ndarray:
-    border = np.zeros(shape, dtype=bool)
-    border[0], border[-1], border[:, 0], border[:, -1] = True, True, True, True
-    return border
-
-
-def _flood(passable: np.ndarray, exits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """4-connected labels of passable cells, and the labels that reach an exit cell (default: the image
-    edge)."""
+def _flood(passable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """4-connected labels of passable cells, and the labels that reach the image edge."""
     _, labels = cv2.connectedComponents(passable.view(np.uint8), connectivity=4)
-    edge = labels[exits] if exits is not None else np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
+    edge = np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
     return labels, np.unique(edge[edge > 0])
-
-
-def _closed_border(above: np.ndarray, *, min_wall_height: float) -> np.ndarray:
-    """(rows, cols) bool: the stretches of each side of the view that lie between the outermost wall cells
-    (>= min_wall_height above the plane) on that side. A bin that fills the view leaves it through its
-    walls, a few cm above the floor: between two walls that leave the view, the border closes the
-    interior instead of opening it. Stretches with no wall on either end stay open."""
-    closed = np.zeros(above.shape, dtype=bool)
-    with np.errstate(invalid="ignore"):
-        wall = above >= min_wall_height
-    for index in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
-        hits = np.flatnonzero(wall[index])
-        if len(hits) >= 2:
-            line = closed[index]
-            line[hits[0]:hits[-1] + 1] = True
-            closed[index] = line
-    return closed
 
 
 def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03) -> np.ndarray:
@@ -258,25 +234,22 @@ def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03
     return ndimage.binary_dilation(np.isin(labels, edge), iterations=radius) & missing
 
 
-def _reaches_edge(above: np.ndarray, outside: np.ndarray, level: float, seed: np.ndarray,
-                  exits: np.ndarray | None = None) -> bool:
+def _reaches_edge(above: np.ndarray, outside: np.ndarray, level: float, seed: np.ndarray) -> bool:
     with np.errstate(invalid="ignore"):
         passable = (above < level) | outside
-    labels, edge = _flood(passable, exits)
+    labels, edge = _flood(passable)
     return bool(np.isin(labels[seed], edge).any())
 
 
-def _spill_level(above: np.ndarray, outside: np.ndarray, seed: np.ndarray, *, low: float, resolution: float,
-                 exits: np.ndarray | None = None) -> float:
-    """Lowest level (metres above the plane) at which a flood from the seed cells reaches an exit (the
-    image edge by default); `low` when it already does there. Binary search: reaching an exit only grows
-    with the level."""
-    if _reaches_edge(above, outside, low, seed, exits):
+def _spill_level(above: np.ndarray, outside: np.ndarray, seed: np.ndarray, *, low: float, resolution: float) -> float:
+    """Lowest level (metres above the plane) at which a flood from the seed cells reaches the image edge;
+    `low` when it already does there. Binary search: reaching the edge only grows with the level."""
+    if _reaches_edge(above, outside, low, seed):
         return low
     high = float(np.nanmax(above)) + resolution
     while high - low > resolution:
         middle = 0.5 * (low + high)
-        if _reaches_edge(above, outside, middle, seed, exits):
+        if _reaches_edge(above, outside, middle, seed):
             high = middle
         else:
             low = middle
@@ -388,6 +361,7 @@ class _Candidate:
     spill: float
     interior: np.ndarray
     floor_cells: int
+    #: Bounded by the wall band and the view's edge (_band_enclosures), not by an enclosing flood.
     closed_border: bool = False
 
 
@@ -447,7 +421,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                          "is the cloud z-up (see --frame/--extrinsics)?")
 
     outside = _unseen_outside(height, pixel)
-    candidates, num_evaluated = _enclosures(image, planes, is_flat, outside, close_border=False, **options)
+    candidates, num_evaluated = _enclosures(image, planes, is_flat, outside, **options)
     # A bin that fills the view leaves it through its walls, and its floor may reach the view's edge:
     # no flood is enclosed, or only a pocket of it. The wall band and the view's edge bound it instead.
     banded = _band_enclosures(image, planes, is_flat, outside, **options)
@@ -471,18 +445,15 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     return detection
 
 
-def _enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *, close_border: bool,
+def _enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *,
                 plane_tolerance: float, min_wall_height: float, min_area: float, rim_margin: float,
                 min_cells: int) -> tuple[list[_Candidate], int]:
     """Candidate bin interiors: for each upward plane, its two largest patches of inlier cells whose
-    flood spills at least min_wall_height above it. close_border: the view's sides close the interior
-    between walls that leave the view (_closed_border)."""
+    flood spills at least min_wall_height above it."""
     pixel = image.grid.pixel_size
-    border = _border(image.height.shape)
     candidates, num_evaluated = [], 0
     for index, (plane, _) in enumerate(planes):
         above = _plane_height_image(image, plane)
-        exits = border & ~_closed_border(above, min_wall_height=min_wall_height) if close_border else None
         with np.errstate(invalid="ignore"):
             inlier = is_flat & (np.abs(above) < plane_tolerance)
         num, labels = cv2.connectedComponents(inlier.view(np.uint8), connectivity=4)
@@ -494,14 +465,14 @@ def _enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.nd
                 break
             seed_cells = labels == label
             num_evaluated += 1
-            spill = _spill_level(above, outside, seed_cells, low=plane_tolerance, resolution=0.002, exits=exits)
+            spill = _spill_level(above, outside, seed_cells, low=plane_tolerance, resolution=0.002)
             if spill < min_wall_height:
                 continue
             interior = _flooded_region(above, spill - rim_margin, seed_cells)
             if interior.sum() * pixel ** 2 < min_area:
                 continue
             floor_cells = int((inlier & interior).sum())
-            candidates.append(_Candidate(plane, index, seed_cells, spill, interior, floor_cells, close_border))
+            candidates.append(_Candidate(plane, index, seed_cells, spill, interior, floor_cells))
     return candidates, num_evaluated
 
 
