@@ -208,8 +208,9 @@ def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg
 
 
 def _plane_height_image(image: _HeightImage, plane: np.ndarray) -> np.ndarray:
-    centres = image.centres()
-    return (centres[..., 0] * plane[0] + centres[..., 1] * plane[1] + image.height * plane[2] + plane[3])
+    x, y = image.grid.cell_centres()
+    # Broadcast the column and row coordinates: no (rows, cols, 2) array per plane.
+    return (x[None, :] * plane[0] + y[:, None] * plane[1]) + image.height * plane[2] + plane[3]
 
 
 # --- the spill search -----------------------------------------------------------------------------------
@@ -287,6 +288,64 @@ def _mask_outline(mask: np.ndarray, grid: Grid) -> np.ndarray:
     return polygon[::-1] if polygon_area(polygon) < 0 else polygon
 
 
+#: Points per cell of the fine height image that places the outline; cells no smaller than this, metres.
+FINE_POINTS_PER_CELL = 1.5
+MIN_FINE_PIXEL = 0.002
+#: Most points the fine image reads (the roi of the interior, evenly strided).
+MAX_FINE_POINTS = 150_000
+
+
+def _refine_interior(points: np.ndarray, coarse: Grid, interior: np.ndarray, plane: np.ndarray,
+                     level: float) -> tuple[np.ndarray, Grid] | None:
+    """The interior redone on a fine height image of the points near the coarse one, so that the outline
+    is not limited by the coarse cell: the fine cells lower than `level` above the plane, within one
+    coarse cell of the coarse interior and connected to its core, holes filled. None when the points are
+    too sparse for a finer image."""
+    pixel = coarse.pixel_size
+    polygon = _mask_outline(interior, coarse)
+    low, high = polygon.min(axis=0) - 2 * pixel, polygon.max(axis=0) + 2 * pixel
+    flat = points.reshape(-1, 3)
+    flat = flat[:: max(1, len(flat) // (4 * MAX_FINE_POINTS))]
+    with np.errstate(invalid="ignore"):
+        near = ((flat[:, 0] >= low[0]) & (flat[:, 0] <= high[0]) & (flat[:, 1] >= low[1]) & (flat[:, 1] <= high[1])
+                & np.isfinite(flat[:, 2]))
+    near_points = flat[near][:: max(1, int(near.sum()) // MAX_FINE_POINTS)].astype(np.float64)
+    if len(near_points) < 100:
+        return None
+    fine_pixel = max(MIN_FINE_PIXEL, float(np.sqrt(np.prod(high - low) / len(near_points) * FINE_POINTS_PER_CELL)))
+    if fine_pixel > 0.75 * pixel:
+        return None
+    shape = (int(np.ceil((high[1] - low[1]) / fine_pixel)) + 1, int(np.ceil((high[0] - low[0]) / fine_pixel)) + 1)
+    grid = Grid(origin_xy=(low[0] + fine_pixel / 2, low[1] + fine_pixel / 2), pixel_size=fine_pixel, shape=shape)
+    cell = grid.cells_of(near_points)
+    height = np.full(grid.num_cells, -np.inf)
+    np.maximum.at(height, cell[cell >= 0], near_points[cell >= 0, 2])
+    height = _drop_spikes(np.where(np.isfinite(height), height, np.nan).reshape(shape))
+    # Cells a sparse sampling left empty take their highest neighbour: a gap between two rim points
+    # must not let the flood out.
+    missing = ~np.isfinite(height)
+    dilated = cv2.dilate(np.where(missing, -np.inf, height).astype(np.float32), np.ones((3, 3), np.uint8))
+    height = np.where(missing & np.isfinite(dilated), dilated, height)
+    x, y = grid.cell_centres()
+    centres = np.stack(np.meshgrid(x, y), axis=-1)
+    above = centres[..., 0] * plane[0] + centres[..., 1] * plane[1] + height * plane[2] + plane[3]
+    coarse_cell = coarse.cells_of(centres.reshape(-1, 2)).reshape(shape)
+    grown = ndimage.binary_dilation(interior).ravel()
+    core = ndimage.binary_erosion(interior, iterations=2).ravel()
+    if not core.any():
+        core = interior.ravel()
+    allowed = (coarse_cell >= 0) & grown[np.maximum(coarse_cell, 0)]
+    seed = (coarse_cell >= 0) & core[np.maximum(coarse_cell, 0)]
+    with np.errstate(invalid="ignore"):
+        passable = allowed & (above < level)
+    labels, _ = _flood(passable)
+    seed_labels = np.unique(labels[seed & passable])
+    region = np.isin(labels, seed_labels[seed_labels > 0])
+    if not region.any():
+        return None
+    return ndimage.binary_fill_holes(region), grid
+
+
 def _roi(polygon: np.ndarray, margin: float) -> tuple[float, float, float, float]:
     low, high = polygon.min(axis=0) - margin, polygon.max(axis=0) + margin
     return float(low[0]), float(high[0]), float(low[1]), float(high[1])
@@ -302,6 +361,8 @@ class _Candidate:
     spill: float
     interior: np.ndarray
     floor_cells: int
+    #: Bounded by the wall band and the view's edge (_band_enclosures), not by an enclosing flood.
+    closed_border: bool = False
 
 
 def _check_points(points) -> np.ndarray:
@@ -351,6 +412,8 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     centres = image.centres()
     flat_xyz = np.column_stack([centres[is_flat], height[is_flat]])
     min_cells = max(30, int(min_area / pixel ** 2 / 10))
+    options = dict(plane_tolerance=plane_tolerance, min_wall_height=min_wall_height, min_area=min_area,
+                   rim_margin=rim_margin, min_cells=min_cells)
     planes = upward_planes(flat_xyz, threshold=plane_tolerance, min_inliers=min_cells, seed=seed)
     timings["planes"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     if not planes:
@@ -358,8 +421,37 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                          "is the cloud z-up (see --frame/--extrinsics)?")
 
     outside = _unseen_outside(height, pixel)
-    candidates: list[_Candidate] = []
-    num_evaluated = 0
+    candidates, num_evaluated = _enclosures(image, planes, is_flat, outside, **options)
+    # A bin that fills the view leaves it through its walls, and its floor may reach the view's edge:
+    # no flood is enclosed, or only a pocket of it. The wall band and the view's edge bound it instead.
+    banded = _band_enclosures(image, planes, is_flat, outside, **options)
+    best_open = max((c.floor_cells for c in candidates), default=0)
+    candidates += [c for c in banded if c.floor_cells > 1.5 * best_open]
+    timings["enclosures"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+
+    if candidates:
+        best = max(candidates, key=lambda c: c.floor_cells)
+        detection = _bin_detection(image, planes, best, outside, min_wall_height=min_wall_height,
+                                   plane_tolerance=plane_tolerance, points=points,
+                                   rim_margin=rim_margin, roi_margin=roi_margin)
+    else:
+        detection = _flat_detection(image, planes, is_flat, plane_tolerance=plane_tolerance, roi_margin=roi_margin)
+    timings["outline"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+    diagnostics = {**detection.diagnostics, "num_points_used": int(len(sample)), "pixel_size": pixel,
+                   "extent": [round(v, 4) for v in extent], "num_planes": len(planes),
+                   "num_floor_candidates": num_evaluated, "num_bin_candidates": len(candidates),
+                   "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
+    object.__setattr__(detection, "diagnostics", diagnostics)
+    return detection
+
+
+def _enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *,
+                plane_tolerance: float, min_wall_height: float, min_area: float, rim_margin: float,
+                min_cells: int) -> tuple[list[_Candidate], int]:
+    """Candidate bin interiors: for each upward plane, its two largest patches of inlier cells whose
+    flood spills at least min_wall_height above it."""
+    pixel = image.grid.pixel_size
+    candidates, num_evaluated = [], 0
     for index, (plane, _) in enumerate(planes):
         above = _plane_height_image(image, plane)
         with np.errstate(invalid="ignore"):
@@ -381,21 +473,58 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                 continue
             floor_cells = int((inlier & interior).sum())
             candidates.append(_Candidate(plane, index, seed_cells, spill, interior, floor_cells))
-    timings["enclosures"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
+    return candidates, num_evaluated
 
-    if candidates:
-        best = max(candidates, key=lambda c: c.floor_cells)
-        detection = _bin_detection(image, planes, best, outside, plane_tolerance=plane_tolerance,
-                                   rim_margin=rim_margin, roi_margin=roi_margin)
-    else:
-        detection = _flat_detection(image, planes, is_flat, plane_tolerance=plane_tolerance, roi_margin=roi_margin)
-    timings["outline"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
-    diagnostics = {**detection.diagnostics, "num_points_used": int(len(sample)), "pixel_size": pixel,
-                   "extent": [round(v, 4) for v in extent], "num_planes": len(planes),
-                   "num_floor_candidates": num_evaluated, "num_bin_candidates": len(candidates),
-                   "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
-    object.__setattr__(detection, "diagnostics", diagnostics)
-    return detection
+
+#: Least share of a banded interior's outer boundary that is wall band (the rest: the view's edge).
+MIN_BAND_SHARE = 0.5
+#: Most share of a banded interior's measured cells that may lie below its floor plane.
+MAX_BELOW_SHARE = 0.05
+
+
+def _band_enclosures(image: _HeightImage, planes, is_flat: np.ndarray, outside: np.ndarray, *,
+                     plane_tolerance: float, min_wall_height: float, min_area: float, rim_margin: float,
+                     min_cells: int) -> list[_Candidate]:
+    """Interiors bounded by a wall band and the view's edge: for each upward plane, the band is the
+    measured cells at least min_wall_height above it; the interior is the union of the band-free regions
+    holding at least min_cells of the plane's inlier cells, holes (parts) filled, kept when the band
+    makes at least MIN_BAND_SHARE of its outer boundary (a table reaches the view's edge all round;
+    parts on it are holes, not boundary)."""
+    pixel = image.grid.pixel_size
+    measured = np.isfinite(image.height)
+    found = []
+    for index, (plane, _) in enumerate(planes):
+        above = _plane_height_image(image, plane)
+        with np.errstate(invalid="ignore"):
+            band = measured & (above >= min_wall_height)
+            inlier = is_flat & (np.abs(above) < plane_tolerance)
+        free = measured & ~band
+        labels, _ = _flood(free)
+        counts = np.bincount(labels[inlier], minlength=labels.max() + 1)
+        counts[0] = 0
+        keep = np.flatnonzero(counts >= min_cells)
+        if not len(keep):
+            continue
+        region = ndimage.binary_fill_holes(np.isin(labels, keep))
+        if region.sum() * pixel ** 2 < min_area:
+            continue
+        # A floor is the lowest surface inside: a part's top (or a tilted plane across parts) has
+        # measured cells below it.
+        with np.errstate(invalid="ignore"):
+            below = int((region & (above < -2 * plane_tolerance)).sum())
+        if below > MAX_BELOW_SHARE * int((region & measured).sum()):
+            continue
+        # The ring around it is wall band or missing data; missing data beyond the view (`outside`) is an
+        # open side, a shadow beside a wall or part is neither.
+        ring = ndimage.binary_dilation(region, iterations=1, border_value=0) & ~region
+        on_edge = int(region[0].sum() + region[-1].sum() + region[:, 0].sum() + region[:, -1].sum())
+        band_ring = int((ring & band).sum())
+        share = band_ring / max(band_ring + int((ring & outside).sum()) + on_edge, 1)
+        if share < MIN_BAND_SHARE:
+            continue
+        wall = float(np.nanmedian(above[ring & band]))
+        found.append(_Candidate(plane, index, region & inlier, wall, region, int((inlier & region).sum()), True))
+    return found
 
 
 def _refit_floor(image: _HeightImage, plane: np.ndarray, interior: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
@@ -430,18 +559,24 @@ def _support_plane(planes, floor_index: int, floor_plane: np.ndarray, interior: 
     return best
 
 
-def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.ndarray, *, plane_tolerance: float,
+def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.ndarray, *, min_wall_height: float,
+                   plane_tolerance: float, points: np.ndarray | None = None,
                    rim_margin: float, roi_margin: float) -> BinDetection:
     grid = image.grid
     plane, floor_rms = _refit_floor(image, best.plane, best.interior, plane_tolerance)
     above = _plane_height_image(image, plane)
     # The flood leaves over the lowest path across the rim, which noise lifts by a few sigma: take the
     # outline far enough below the spill level that noisy rim cells stay out.
-    spill = _spill_level(above, outside, best.seed, low=plane_tolerance, resolution=0.001)
     margin = rim_margin + 4.0 * floor_rms
-    interior = _flooded_region(above, spill - margin, best.seed)
-    best = replace(best, spill=spill, interior=interior)
-    inner = _mask_outline(best.interior, grid)
+    if best.closed_border:
+        spill = best.spill
+    else:
+        spill = _spill_level(above, outside, best.seed, low=plane_tolerance, resolution=0.001)
+        interior = _flooded_region(above, spill - margin, best.seed)
+        best = replace(best, spill=spill, interior=interior)
+    level = min_wall_height if best.closed_border else spill - margin
+    refined = _refine_interior(points, grid, best.interior, plane, level) if points is not None else None
+    inner = _mask_outline(*refined) if refined is not None else _mask_outline(best.interior, grid)
     with np.errstate(invalid="ignore"):
         floor_cells = best.interior & (np.abs(above) < plane_tolerance)
     floor_cells = ndimage.binary_opening(floor_cells) if ndimage.binary_opening(floor_cells).sum() >= 3 else floor_cells
@@ -464,7 +599,7 @@ def _bin_detection(image: _HeightImage, planes, best: _Candidate, outside: np.nd
                    "open_edge_cells": int(open_edge.sum()), "touches_view_edge": touches_view_edge,
                    "interior_area_m2": round(abs(polygon_area(inner)), 5),
                    "floor_cells": best.floor_cells, "plane_candidate": best.plane_index,
-                   "outline_level": round(spill - margin, 4)}
+                   "outline_level": round(spill - margin, 4), "closed_border": best.closed_border}
     return BinDetection(kind="bin", floor_plane=plane, support_plane=support, inner_polygon_xy=inner,
                         floor_polygon_xy=floor_polygon, rim_z=rim_z, floor_z=floor_z,
                         roi=_roi(inner, roi_margin), confidence=confidence, diagnostics=diagnostics)
