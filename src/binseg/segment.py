@@ -179,8 +179,11 @@ class Segmenter:
         if region is None and self.localize and self.preprocess_config.roi is None:
             from binseg.localization import detect_bin
 
-            detection = detect_bin(cloud.points)
-            region = detection if detection.is_bin else None
+            try:
+                detection = detect_bin(cloud.points)
+            except InputError:  # nothing bin-like in view (no upward surface): the scan is segmented whole
+                detection = None
+            region = detection if detection is not None and detection.is_bin else None
             timings["localize"] = (time.perf_counter() - start) * 1e3
         try:
             result = segment_cloud(cloud, self._predict_logits, self.preprocess_config, region=region)

@@ -11,7 +11,8 @@ def _run_evaluate(args) -> int:
     from binseg.evaluation.report import evaluate_model, write_report
     from binseg.segment import Segmenter
 
-    segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads)
+    segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
+                               localize=args.localize)
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "
@@ -35,5 +36,9 @@ def register(subparsers) -> None:
     parser.add_argument("--worst", type=int, default=4, help="overlay pictures of this many worst scans (default 4)")
     parser.add_argument("--num-threads", type=int, default=None,
                         help="CPU threads of the network (default: half the available cores, at least one)")
+    parser.add_argument("--cell", type=Path, default=None,
+                        help="cell.json from `binseg cell`: points outside its interior are background, as in segment")
+    parser.add_argument("--localize", action="store_true",
+                        help="detect the bin in each scan, as `binseg segment --localize` does")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_run_evaluate)
