@@ -343,3 +343,15 @@ def test_localize_limits_labels_to_the_detected_interior(tmp_path):
     assert outside.any() and not result.labels[outside].any() and result.labels.any()
     # Without localizing, the same model labels the rim and what stands around the bin workpiece too.
     assert Segmenter.load(model).segment(points).labels[outside].any()
+
+
+def test_localize_segments_a_scan_without_any_floor_whole(rule_model, boxes):
+    # A box scene tilted on its side has no upward surface: detection finds nothing, the scan is segmented whole.
+    from binseg.localization import detect_bin
+
+    wall = boxes.points[:, [2, 0, 1]].copy()  # (x, y, z) -> (z, x, y): the floor becomes a vertical wall
+    with pytest.raises(InputError):
+        detect_bin(wall)
+    localized = Segmenter.load(rule_model, localize=True, pixel_size_rule="auto").segment(wall)
+    plain = Segmenter.load(rule_model, pixel_size_rule="auto").segment(wall)
+    assert localized.region is None and np.array_equal(localized.labels, plain.labels)
