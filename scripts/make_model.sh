@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # data | train | evaluate | all (= data, train, evaluate) | finetune
+STEP=${1:-all}              # data | train | randomized | evaluate | all (= data, train, randomized, evaluate) | finetune
 
 simulate() {  # name bin workpiece seed scans
   "$BINSEG" simulate --out "$DATA/$1" --bin "$2" --workpiece "$3" --seed "$4" --scans "$5" \
@@ -41,6 +41,28 @@ if [[ $STEP == train || $STEP == all ]]; then
   cp "$DATA/run/best.pt" src/binseg/models/default.pt
 fi
 
+# Stage 3 (shipped): fine-tune stage 1 on randomized scenes (`simulate --randomize`: procedural bins with
+# drafted walls, rims, ribs, feet, trays, soft totes; tables, pallets, conveyors, neighbouring bins, clutter and
+# a robot; six sensor models at 0.5-2.5 m, tilted up to 30 degrees), each cropped to its bin's outer
+# footprint + 3 cm (--crop-to-bin), which is what the network sees of a real bin that fills the view or of a
+# located bin. Test: four other parts (three of them never seen in training) in other randomized scenes.
+RPARTS=(plate_holes l_bracket washer channel z_bracket slotted_plate flange mounting_plate gear_shaft random random random)
+RTEST=(t_plate gusset ring_screw random)
+if [[ $STEP == randomized || $STEP == all ]]; then
+  for i in "${!RPARTS[@]}"; do
+    "$BINSEG" simulate --randomize --crop-to-bin --out "$DATA/rand/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
+      --seed $((300 + i)) --scans 20 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  for i in "${!RTEST[@]}"; do
+    "$BINSEG" simulate --randomize --crop-to-bin --out "$DATA/rand/test/$i-${RTEST[$i]}" --workpiece "${RTEST[$i]}" \
+      --seed $((980 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  "$BINSEG" train "$DATA"/rand/train/* --out "$DATA/rand/run" --init-from "$DATA/run/best.pt" --arch unet \
+    --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context \
+    --batch-size 12 --lr 1e-3 --max-minutes "${MINUTES3:-40}" --seed 0 --no-progress
+  cp "$DATA/rand/run/best.pt" src/binseg/models/default.pt
+fi
+
 if [[ $STEP == finetune ]]; then
   # Stage 2 (not shipped, see docs/MODEL.md): fine-tune for real scans: floor around the bin, tilted bins,
   # other height spreads. Better on unseen parts and the real PhoXi scans, 1.1 points worse on the test set.
@@ -50,8 +72,8 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen; do
-    "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_$set"
+  for set in test unseen rand/test; do
+    "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
   if [ -d ../shared/real/phoxi ]; then
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data ../shared/real/phoxi --out "$DATA/eval_phoxi"
