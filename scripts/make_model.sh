@@ -48,6 +48,8 @@ fi
 # located bin. Test: four other parts (three of them never seen in training) in other randomized scenes.
 RPARTS=(plate_holes l_bracket washer channel z_bracket slotted_plate flange mounting_plate gear_shaft random random random)
 RTEST=(t_plate gusset ring_screw random)
+BOX=("paper_small plate_holes" "paper_large l_bracket" "euro_quarter washer" "euro_eighth channel"
+     "lattice_box z_bracket" "dented_quarter slotted_plate")
 if [[ $STEP == randomized || $STEP == all ]]; then
   for i in "${!RPARTS[@]}"; do
     "$BINSEG" simulate --randomize --crop-to-bin --out "$DATA/rand/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
@@ -57,10 +59,18 @@ if [[ $STEP == randomized || $STEP == all ]]; then
     "$BINSEG" simulate --randomize --crop-to-bin --out "$DATA/rand/test/$i-${RTEST[$i]}" --workpiece "${RTEST[$i]}" \
       --seed $((980 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
   done
+  # Old-style boxes (cropped, 2.4 m, phoxi noise) again, so the second pass keeps what stage 1 knew of them.
+  for i in "${!BOX[@]}"; do set -- ${BOX[$i]}
+    "$BINSEG" simulate --out "$DATA/rand/box/$i-$1-$2" --bin "$1" --workpiece "$2" --seed $((100 + i)) --scans 16 \
+      --noise phoxi --crop-to-bin --resolution 384 --no-pictures --workers "$WORKERS"
+  done
   "$BINSEG" train "$DATA"/rand/train/* --out "$DATA/rand/run" --init-from "$DATA/run/best.pt" --arch unet \
     --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context \
     --batch-size 12 --lr 1e-3 --max-minutes "${MINUTES3:-40}" --seed 0 --no-progress
-  cp "$DATA/rand/run/best.pt" src/binseg/models/default.pt
+  "$BINSEG" train "$DATA"/rand/train/* "$DATA"/rand/box/* --out "$DATA/rand/run2" --init-from "$DATA/rand/run/best.pt" \
+    --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context \
+    --batch-size 12 --lr 5e-4 --max-minutes "${MINUTES4:-22}" --seed 1 --no-progress
+  cp "$DATA/rand/run2/best.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then

@@ -12,7 +12,7 @@ from binseg.segment import DEFAULT_MODEL, Segmenter  # noqa: E402
 from binseg.types import IGNORE  # noqa: E402
 
 #: This old-style scan (a built-in box bin cropped to its footprint, 384 pixels, one seed) measured 94.6 %
-#: with the stage-1 model and 84.5 % with the randomized-scene model that replaced it (docs/MODEL.md: it
+#: with the stage-1 model and 84.3 % with the randomized-scene model that replaced it (docs/MODEL.md: it
 #: trades old-style boxes for real cells); the threshold guards against a broken model, not a tuned figure.
 MIN_MEAN_IOU = 0.80
 
@@ -51,7 +51,7 @@ def test_backends_agree_on_the_shipped_model(scan):
 
 @pytest.mark.shared
 def test_default_model_on_the_real_phoxi_scans_full_view(phoxi_dir):
-    # The whole sensor view, no box given, as a user first runs it. docs/MODEL.md measures 71.7 % point mean
+    # The whole sensor view, no box given, as a user first runs it. docs/MODEL.md measures 78.2 % point mean
     # IoU over the three scans (benchmarks/real.py); the stage-1 model it replaced measured 45.9 %.
     from binseg.io.layout import read_phoxi_scans
 
@@ -61,4 +61,4 @@ def test_default_model_on_the_real_phoxi_scans_full_view(phoxi_dir):
         labels, truth = segmenter(scan.points).reshape(-1), scan.labels.reshape(-1)
         measured = truth != IGNORE
         total += confusion_matrix(labels[measured], truth[measured])
-    assert mean_iou(total) > 0.65
+    assert mean_iou(total) > 0.70
