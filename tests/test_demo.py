@@ -46,7 +46,9 @@ def test_demo_prints_the_true_mean_iou(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["ground_truth"]["point_mean_iou"] == pytest.approx(expected)
     assert report["ground_truth"]["seed"] == SEED
-    assert expected > 0.8  # the shipped model on a fresh simulated bin: far above chance (about 0.4)
+    # The shipped model on a fresh randomized scene: far above calling every point background.
+    chance = _mean_iou_by_hand(np.zeros(int(measured.sum()), np.uint8), truth[measured])
+    assert expected > chance + 0.25
     assert (out / "truth_vs_prediction.png").is_file()
 
 

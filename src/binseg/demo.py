@@ -15,20 +15,19 @@ from binseg.types import IGNORE, WORKPIECE
 
 
 def _fresh_scan(seed: int):
+    """One randomized scene (docs/SIMULATION.md: procedural bin, surroundings, sensor and camera drawn from
+    the seed), cropped to the bin as a bin that fills a real sensor's view is; returns (scan, bin, part)."""
     from binseg.io.layout import crop_to_roi
-    from binseg.simulation import list_bins, list_workpieces, simulate_scene
+    from binseg.simulation import list_workpieces, simulate_scene
 
     rng = np.random.default_rng(seed)
-    bins = [name for name in list_bins() if "damaged" not in name]
-    workpieces = list(list_workpieces())
-    bin_name = str(rng.choice(bins))
-    workpiece = str(rng.choice(workpieces))
+    workpiece = str(rng.choice(list(list_workpieces())))
     # 30-70 parts: a realistic fill that settles in seconds (a full bin of small parts takes a minute).
     num_parts = int(rng.integers(30, 71))
-    scans = simulate_scene(bin=bin_name, workpiece=workpiece, num_parts=num_parts, noise="phoxi", seed=seed,
-                           scans_per_scene=1, crop_to_bin=True)
-    # A cell crops its scans to the bin; so does the simulator's region of interest (the floor around the
-    # bin becomes missing points, labelled background).
+    scans = simulate_scene(workpiece=workpiece, num_parts=num_parts, seed=seed, scans_per_scene=1,
+                           resolution=384, randomize=True, crop_to_bin=True)
+    factors = scans[-1].meta["factors"]
+    bin_name = f"{factors.get('bin_style', 'procedural')} bin, {factors.get('sensor', '?')} sensor"
     return crop_to_roi(scans[-1]), bin_name, workpiece
 
 
@@ -62,8 +61,9 @@ def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, b
     start = time.perf_counter()
     scan, bin_name, workpiece = _fresh_scan(seed)
     simulate_s = time.perf_counter() - start
-    print(f"simulated bin '{bin_name}' with {scan.meta.get('num_dropped', scan.meta.get('num_parts'))} x "
-          f"'{workpiece}' (seed {seed}, phoxi noise) in {simulate_s:.1f} s")
+    print(f"simulated a randomized scene ({bin_name}) with "
+          f"{scan.meta.get('num_dropped', scan.meta.get('num_parts'))} x '{workpiece}' (seed {seed}) in "
+          f"{simulate_s:.1f} s")
     segmenter.segment(scan.points)  # warm-up: the first call pays one-off allocations
     result = segmenter.segment(scan.points)
     confusion, num_measured = score_against_truth(result.labels, scan.labels)
