@@ -152,10 +152,7 @@ CASES = [
 ]
 
 #: Cases whose fix belongs to another branch or area: {reason: ids}.
-XFAIL = {
-    "network/export.py (not this branch's area): an unreadable ONNX file's message says what is wrong but not "
-    "what to do": {"segment-garbage-onnx"},
-}
+XFAIL: dict[str, set[str]] = {}
 
 
 def _write_dataset(folder, scans):

@@ -64,7 +64,8 @@ class OnnxModel:
         try:
             self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own Fail/InvalidProtobuf types
-            raise InputError(f"{path} is not a readable ONNX model ({str(error).splitlines()[0][:200]})") from None
+            raise InputError(f"{path} is not a readable ONNX model ({str(error).splitlines()[0][:200]}); pass an "
+                             "ONNX file written by `binseg export`, or the .pt checkpoint with --backend torch") from None
         self.path = path
         self.info = _read_metadata(path, self.session.get_modelmeta().custom_metadata_map.get("binseg"))
 
