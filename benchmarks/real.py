@@ -19,22 +19,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 
 
-def point_confusion(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    """2x2 counts [truth, predicted] over the points whose truth is 0 or 1 (IGNORE and others left out)."""
-    keep = truth <= 1
-    return np.bincount(truth[keep].astype(np.int64) * 2 + predicted[keep].astype(np.int64),
-                       minlength=4).reshape(2, 2)
-
-
-def ious(confusion: np.ndarray) -> tuple[float, float]:
-    """(background IoU, workpiece IoU)."""
-    tp = np.diag(confusion).astype(float)
-    union = confusion.sum(0) + confusion.sum(1) - tp
-    with np.errstate(invalid="ignore", divide="ignore"):
-        values = np.where(union > 0, tp / union, np.nan)
-    return float(values[0]), float(values[1])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
@@ -45,6 +29,7 @@ def main() -> None:
     if not args.data.exists():
         raise SystemExit(f"real scans not found at {args.data}: pass --data DIR (a dataset or a PhoXi folder)")
 
+    from binseg.evaluation.metrics import confusion_matrix, iou_per_class
     from binseg.io.layout import read_dataset_scans
     from binseg.segment import Segmenter
 
@@ -61,14 +46,14 @@ def main() -> None:
         start = time.perf_counter()
         labels = segmenter(scan.points)
         elapsed = (time.perf_counter() - start) * 1e3
-        confusion = point_confusion(labels.reshape(-1), scan.labels.reshape(-1))
+        confusion = confusion_matrix(labels.reshape(-1), scan.labels.reshape(-1))  # IGNORE (no depth) left out
         total += confusion
-        background, workpiece = ious(confusion)
+        background, workpiece = iou_per_class(confusion)
         per_scan.append((background + workpiece) / 2)
         share = confusion[1].sum() / confusion.sum()
         print(f"| {scan.name} | {confusion.sum():,} | {share:.1%} | {background:.2%} | {workpiece:.2%} | "
               f"{per_scan[-1]:.2%} | {elapsed:.0f} |")
-    background, workpiece = ious(total)
+    background, workpiece = iou_per_class(total)
     print(f"| **all points** | {total.sum():,} | | {background:.2%} | {workpiece:.2%} | "
           f"**{(background + workpiece) / 2:.2%}** | |")
     print(f"\nmean over scans of the mean IoU: {np.mean(per_scan):.2%}")

@@ -63,8 +63,10 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
 
 def _region_json(region) -> dict:
     """The bin interior the labels were limited to, and where it came from (a cell file or a detection)."""
+    from binseg.localization import Cell
+
     record = region.to_json()
-    record["source"] = "cell" if hasattr(region, "sources") else "detection"
+    record["source"] = "cell" if isinstance(region, Cell) else "detection"
     return record
 
 

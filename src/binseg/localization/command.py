@@ -10,7 +10,7 @@ import numpy as np
 
 def _run_cell(args) -> int:
     from binseg._checks import InputError
-    from binseg.commands import expand_inputs, load_input_cloud
+    from binseg.cli_args import expand_inputs, load_input_cloud
     from binseg.localization.bin import detect_bin
     from binseg.localization.cell import Cell, write_cell
     from binseg.localization.overlay import detection_picture
@@ -37,7 +37,7 @@ def _run_cell(args) -> int:
 
 
 def register(subparsers) -> None:
-    from binseg.commands import add_input_arguments
+    from binseg.cli_args import add_input_arguments
 
     parser = subparsers.add_parser(
         "cell", help="measure the bin (interior, floor plane, roi) from empty-bin scans",
