@@ -109,3 +109,38 @@ def test_support_falls_back_to_the_median_without_a_horizontal_plane_and_bad_mod
         PreprocessConfig(height_input="metres")
     # A checkpoint written before height inputs existed has no such key: it is the paper's standardization.
     assert PreprocessConfig.from_json({"frame_size": 64}).height_input == "standardized"
+
+
+def test_floor_heights_are_metres_above_the_given_floor_and_without_one_above_the_support_plane():
+    heights, box = _tilted_floor_with_a_box()
+    is_grid = np.ones(heights.shape, bool)
+    is_grid[:, :2] = False
+    frame = np.where(is_grid, heights, 0).astype(np.float32)
+    # The located floor 1 cm below the floor the map shows: every floor pixel is 0.1 units above it.
+    cols = np.indices(frame.shape)[1]
+    floor = (0.29 + 0.05 * cols * 0.005).astype(np.float32)
+    out, reference = encode_heights(frame, is_grid, "floor", pixel_size=0.005, floor=floor)
+    assert reference["floor"] == "located"
+    np.testing.assert_allclose(out[is_grid & ~box], 0.1, atol=1e-4)
+    np.testing.assert_allclose(out[box], 0.6, atol=1e-4)
+    assert np.all(out[~is_grid] == 0)
+    # No floor located: the map's own support plane, exactly as the "support" input.
+    fallback, reference = encode_heights(frame, is_grid, "floor", pixel_size=0.005)
+    assert reference["floor"].startswith("support plane")
+    np.testing.assert_array_equal(fallback, encode_heights(frame, is_grid, "support", pixel_size=0.005)[0])
+    with pytest.raises(InputError, match="floor heights shape"):
+        encode_heights(frame, is_grid, "floor", floor=floor[:-1])
+
+
+def test_floor_heights_of_a_plane_at_the_grid_cell_centres():
+    from binseg.pipeline import floor_heights
+    from binseg.types import Grid
+
+    grid = Grid(origin_xy=(1.0, -2.0), pixel_size=0.5, shape=(2, 3))
+    # 0.1 x + 0.2 y + 2 z - 1 = 0  <=>  z = (1 - 0.1 x - 0.2 y) / 2; cell (row 1, col 2) is at x = 2, y = -1.5.
+    heights = floor_heights(grid, (0.1, 0.2, 2.0, -1.0))
+    assert heights.shape == (2, 3) and heights.dtype == np.float32
+    assert heights[1, 2] == pytest.approx((1 - 0.2 + 0.3) / 2)
+    assert heights[0, 0] == pytest.approx((1 - 0.1 + 0.4) / 2)
+    with pytest.raises(InputError, match="vertical"):
+        floor_heights(grid, (1.0, 0.0, 0.0, 0.0))

@@ -423,3 +423,41 @@ def test_a_model_that_recommends_localization_localizes_unless_told_not_to(tmp_p
         reports[len(flags)] = json.loads((out / "report.json").read_text())
     assert reports[0]["bin"]["kind"] == "bin" and reports[0]["view"] == "bin"
     assert reports[1]["bin"] is None and reports[1]["view"] == "whole view"
+
+
+def test_a_floor_input_model_sees_heights_above_the_located_floor_with_or_without_localizing():
+    from binseg.localization import locate_bin
+    from binseg.localization.scenes import bin_truth, make_tote_scene, random_tote_scene
+
+    scene = random_tote_scene(3, num_parts=6)
+    points = make_tote_scene(scene)
+    inputs = []
+
+    def record(batch):  # a network that sees its input and calls everything background
+        inputs.append(batch[0, 0].copy())
+        return np.stack([np.ones_like(batch[:, 0]), np.zeros_like(batch[:, 0])], axis=1)
+
+    config = PreprocessConfig(pixel_size=0.002, pixel_size_rule="auto", frame_size=256, fill_kernel=3,
+                              height_input="floor")
+    results = {}
+    for localize in (True, False):
+        segmenter = Segmenter(record, config, info={}, backend="torch", localize=localize)
+        results[localize] = segmenter.segment(points)
+        assert "localize" in results[localize].timings_ms  # the floor input needs the floor either way
+    located = locate_bin(points)
+    for result, network_input in zip(results.values(), inputs):
+        reference = result.prepared.height_reference
+        assert reference["floor"] == "located"
+        np.testing.assert_allclose(reference["floor_plane"], located.floor_plane)
+        # Independently: the scene's true floor plane, 0 at the floor cells, in 10 cm units elsewhere.
+        a, b, c, d = bin_truth(scene)["floor_plane"]
+        grid, framing = result.prepared.depth_map.grid, result.prepared.framing
+        xs, ys = grid.cell_centres()
+        above_truth = (result.prepared.filled - (-(a * xs[None, :] + b * ys[:, None] + d) / c)) / 0.1
+        observed = framing.from_frame(network_input)
+        inside = framing.from_frame(result.prepared.is_grid)
+        assert np.abs(observed - above_truth)[inside].max() < 0.03  # within 3 mm of the truth everywhere
+    # The same scene 0.7 m higher gives the same input: the floor is 0 wherever the bin stands.
+    lifted = points + np.float32([0, 0, 0.7])
+    Segmenter(record, config, info={}, backend="torch", localize=True).segment(lifted)
+    np.testing.assert_allclose(inputs[-1], inputs[0], atol=2e-3)

@@ -459,3 +459,33 @@ def test_a_cell_makes_training_labels_background_outside_its_interior(toy_data, 
                  "--frame-size", "64", "--pixel-size-rule", "fixed", "--base-channels", "4", "--hyper", "levels=2",
                  "--batch-size", "3", "--cache-dir", str(tmp_path / "cache"), "--no-progress"]) == 0
     assert load_checkpoint(out / "best.pt").preprocess.roi is None
+
+
+def test_floor_input_frames_are_built_on_the_floor_segment_would_locate(tmp_path):
+    from binseg.localization import locate_bin
+    from binseg.localization.scenes import make_tote_scene, random_tote_scene
+    from binseg.pipeline import preprocess
+    from binseg.types import PointCloud
+
+    points = make_tote_scene(random_tote_scene(3, num_parts=6))
+    labels = np.zeros(len(points), np.uint8)
+    write_dataset_info(tmp_path, {"name": "tote"})
+    write_scan(tmp_path, 0, Scan(points=points, labels=labels, meta={}))
+    (source,) = frames.list_scan_sources([tmp_path])
+    config = PreprocessConfig(frame_size=256, pixel_size=0.002, pixel_size_rule="auto", fill_kernel=3,
+                              height_input="floor")
+    path = frames.prepare_frame(source, config, tmp_path / "cache")
+    located = locate_bin(points)
+    assert located is not None
+    expected = preprocess(PointCloud(points, labels=labels), config, floor_plane=located.floor_plane)
+    assert expected.height_reference["floor"] == "located"
+    with np.load(path) as archive:
+        np.testing.assert_array_equal(archive["frame"], expected.network_input)
+    # A scan with no bin in view (a flat table) is framed on its support plane instead, as segment does.
+    table = np.column_stack([np.random.default_rng(0).uniform(0, 0.3, (3000, 2)), np.full(3000, 0.4)])
+    write_dataset_info(tmp_path / "flat", {"name": "flat"})
+    write_scan(tmp_path / "flat", 0, Scan(points=table.astype(np.float32), labels=np.zeros(3000, np.uint8), meta={}))
+    (flat,) = frames.list_scan_sources([tmp_path / "flat"])
+    with np.load(frames.prepare_frame(flat, config, tmp_path / "cache")) as archive:
+        is_grid = archive["is_grid"]
+        np.testing.assert_allclose(archive["frame"][is_grid], 0.0, atol=1e-3)  # the table is its own floor

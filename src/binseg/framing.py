@@ -65,7 +65,10 @@ def standardize(frame: np.ndarray, is_grid: np.ndarray, *, include_padding: bool
 #:     whatever else is in view (a table, a robot, a tall neighbouring bin), which standardization changes.
 #: "support" : metres above the map's dominant near-horizontal plane (RANSAC: a table, the bin floor), in units
 #:     of HEIGHT_UNIT_M; it also takes out a tilted support or camera.
-HEIGHT_INPUTS = ("standardized", "relative", "support")
+#: "floor" : metres above the located bin floor (binseg.localization's floor plane, found in the scan itself or
+#:     measured once with `binseg cell`), in units of HEIGHT_UNIT_M: the floor is 0 in every scene, whatever
+#:     fills the bin or stands around it. Without a located floor, as "support".
+HEIGHT_INPUTS = ("standardized", "relative", "support", "floor")
 
 #: The unit of the metric inputs: 10 cm, so that parts (a few mm to 20 cm) span about the range of values a
 #: standardized bin has.
@@ -73,8 +76,12 @@ HEIGHT_UNIT_M = 0.1
 
 
 def encode_heights(frame: np.ndarray, is_grid: np.ndarray, mode: str = "standardized", *,
-                   pixel_size: float = 0.001, include_padding: bool = False) -> tuple[np.ndarray, dict]:
+                   pixel_size: float = 0.001, include_padding: bool = False,
+                   floor: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """(s, s) hole-free heights in metres -> (network input (s, s) float32, reference).
+
+    floor : "floor" only: (s, s) heights of the located floor plane under each pixel, metres (None: no floor
+        was located, and the input falls back to "support"; reference["floor"] says which was used).
 
     Padding becomes 0 (with include_padding, "standardized" only: the paper's statistics over the whole
     padded frame, see standardize). reference records what was subtracted and the scale: {"mode", "offset_m", "scale_m"},
@@ -96,7 +103,14 @@ def encode_heights(frame: np.ndarray, is_grid: np.ndarray, mode: str = "standard
     values = _heights_to_encode(frame, is_grid)
     reference = {"mode": mode, "offset_m": float(np.median(values)), "scale_m": HEIGHT_UNIT_M}
     base = np.float32(reference["offset_m"])
-    if mode == "support":
+    if mode == "floor" and floor is not None:
+        if floor.shape != frame.shape:
+            raise InputError(f"floor heights shape {floor.shape} does not match frame shape {frame.shape}")
+        base = floor.astype(np.float32)
+        reference.update(offset_m=float(np.median(floor[is_grid])), floor="located")
+    elif mode in ("support", "floor"):
+        if mode == "floor":
+            reference["floor"] = "support plane (no floor located)"
         plane = support_plane(frame, is_grid, pixel_size=pixel_size)
         if plane is not None:
             rows, cols = np.indices(frame.shape, dtype=np.float32)

@@ -78,8 +78,13 @@ class Preprocessed:
         }
 
 
-def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig()) -> Preprocessed:
-    """Run stages 1-4 on a cloud (with its labels, if any, carried to cells and frame)."""
+def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig(), *,
+               floor_plane=None) -> Preprocessed:
+    """Run stages 1-4 on a cloud (with its labels, if any, carried to cells and frame).
+
+    floor_plane : (a, b, c, d) of the located bin floor (height above it = a x + b y + c z + d, world metres),
+        for config.height_input "floor"; None there falls back to the map's support plane. Ignored otherwise.
+    """
     if not isinstance(cloud, PointCloud):
         raise TypeError(f"cloud must be a PointCloud, got {type(cloud).__name__}; wrap it with PointCloud(points)")
     if cloud.num_points == 0:
@@ -103,15 +108,29 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig())
     framing = fit_frame(grid.shape, config.frame_size)
     is_grid = framing.grid_in_frame()
     is_padding_standardized = config.standardize_over == "frame"
+    floor = None
+    if config.height_input == "floor" and floor_plane is not None:
+        floor = framing.to_frame(floor_heights(grid, floor_plane), fill_value=0)
     network_input, reference = encode_heights(framing.to_frame(filled, fill_value=0), is_grid,
                                               config.height_input, pixel_size=grid.pixel_size,
-                                              include_padding=is_padding_standardized)
+                                              include_padding=is_padding_standardized, floor=floor)
+    if floor is not None:
+        reference["floor_plane"] = [float(v) for v in floor_plane]
     frame_labels = None if cell_labels is None else framing.to_frame(cell_labels, fill_value=IGNORE)
     timings["frame"] = (time.perf_counter() - start) * 1e3
     return Preprocessed(depth_map=depth_map, filled=filled, framing=framing, network_input=network_input,
                         is_grid=is_grid, height_reference=reference, cell_labels=cell_labels,
                         frame_labels=frame_labels, timings_ms=timings,
                         is_padding_standardized=is_padding_standardized)
+
+
+def floor_heights(grid, floor_plane) -> np.ndarray:
+    """(rows, cols) float32 height z of the plane a x + b y + c z + d = 0 at each cell centre of the grid."""
+    a, b, c, d = (float(v) for v in floor_plane)
+    if not abs(c) > 1e-6:
+        raise InputError(f"floor plane {list(floor_plane)} is vertical; a bin floor must face up")
+    xs, ys = grid.cell_centres()
+    return (-(a * xs[None, :] + b * ys[:, None] + d) / c).astype(np.float32)
 
 
 def logits_to_frame_mask(logits: np.ndarray) -> np.ndarray:
@@ -180,7 +199,7 @@ class Segmentation:
 
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
-                  config: PreprocessConfig = PreprocessConfig(), *, region=None) -> Segmentation:
+                  config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, 1, s, s) float32 standardized frames -> (B, 2, s, s) logits (a torch model through
@@ -188,13 +207,17 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     config : the model's preprocessing (PreprocessConfig saved in its checkpoint).
     region : a bin interior (anything with .roi and .interior_mask(points), e.g. binseg.localization's Cell or
         BinDetection). The grid covers its roi (unless config has a roi of its own) and every point and cell
-        outside the interior is background: walls, rim and whatever stands around the bin.
+        outside the interior is background: walls, rim and whatever stands around the bin. Its floor_plane is
+        the floor of the "floor" height input.
+    floor_plane : the bin floor for the "floor" height input when no region is given (see preprocess).
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
         config = replace(config, roi=tuple(float(v) for v in region.roi))
         view = "bin"
-    prepared = preprocess(cloud, config)
+    if floor_plane is None and region is not None:
+        floor_plane = getattr(region, "floor_plane", None)
+    prepared = preprocess(cloud, config, floor_plane=floor_plane)
     start = time.perf_counter()
     logits = np.asarray(predict_logits(prepared.network_input[None, None]))
     size = config.frame_size

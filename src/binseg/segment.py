@@ -190,8 +190,16 @@ class Segmenter:
             region = located
             timings["localize"] = (time.perf_counter() - start) * 1e3
         config = self.preprocess_config
+        floor_plane = None
+        if region is None and config.height_input == "floor":
+            # The model's input is the height above the bin floor: it needs the floor even when the interior
+            # is not imposed (--no-localize, a roi).
+            if located is _NOT_TRIED:
+                located = _located_bin(cloud)
+                timings["localize"] = (time.perf_counter() - start) * 1e3
+            floor_plane = None if located is None else located.floor_plane
         try:
-            result = segment_cloud(cloud, self._predict_logits, config, region=region)
+            result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane)
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
@@ -210,7 +218,8 @@ class Segmenter:
             high = np.asarray(located.inner_polygon_xy).max(axis=0) + WIDE_VIEW_MARGIN
             wide_roi = (float(low[0]), float(high[0]), float(low[1]), float(high[1]))
             try:
-                result = segment_cloud(cloud, self._predict_logits, replace(config, roi=wide_roi))
+                result = segment_cloud(cloud, self._predict_logits, replace(config, roi=wide_roi),
+                                       floor_plane=located.floor_plane)
                 return replace(result, view=f"the located bin + {WIDE_VIEW_MARGIN:g} m (the whole view does not "
                                             "fit the frame)")
             except FrameFitError:
@@ -237,14 +246,10 @@ _NOT_TRIED = object()
 
 
 def _located_bin(cloud: PointCloud):
-    """The bin detected in the cloud (binseg.localization.detect_bin), or None when no bin is in view."""
-    from binseg.localization import detect_bin
+    """The bin detected in the cloud (binseg.localization.locate_bin), or None when no bin is in view."""
+    from binseg.localization import locate_bin
 
-    try:
-        detection = detect_bin(_as_organized(cloud))
-    except InputError:  # nothing bin-like in view (no upward surface)
-        return None
-    return detection if detection is not None and detection.is_bin else None
+    return locate_bin(_as_organized(cloud))
 
 
 def _model_frame_message(error: Exception, config: PreprocessConfig) -> str:

@@ -1037,6 +1037,16 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     return detection
 
 
+def locate_bin(points: np.ndarray) -> BinDetection | None:
+    """The bin in a scan (detect_bin with its defaults), or None when no bin is in view (a flat work surface,
+    or nothing bin-like at all): what `segment` localizes and what training computes the floor input from."""
+    try:
+        detection = detect_bin(points)
+    except InputError:  # nothing bin-like in view (no upward surface)
+        return None
+    return detection if detection is not None and detection.is_bin else None
+
+
 def _bin_detection(points: np.ndarray, image: _HeightImage, best: _Candidate, is_flat: np.ndarray, *,
                    tolerance: float, level: float, noise: float, rim_margin: float, roi_margin: float,
                    min_cells: int, seed: int) -> BinDetection:

@@ -159,18 +159,28 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
     if scan.labels is None:
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
                          "(simulated, auto-labelled or corrected)")
+    floor_plane = located_floor(scan) if config.height_input == "floor" else None
     try:
-        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config)
+        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
     except FrameFitError:
         if layout.bin_roi(scan.meta) is None:
             raise
         scan = layout.crop_to_roi(scan, margin=WIDE_VIEW_MARGIN, roi=layout.bin_roi(scan.meta))
-        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config)
+        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
                      is_grid=prepared.is_grid, padding_value=np.float32(prepared.padding_value))
     return path
+
+
+def located_floor(scan) -> np.ndarray | None:
+    """The bin floor plane that `segment` would locate in this scan (the same detector on the same points, so
+    that training sees the floor input as inference does, errors included), or None when no bin is found."""
+    from binseg.localization import locate_bin
+
+    detection = locate_bin(scan.points)
+    return None if detection is None else detection.floor_plane
 
 
 def _is_valid_frame_file(path: Path, frame_size: int) -> bool:
