@@ -147,6 +147,35 @@ def test_drafted_rim_is_wider_than_the_floor_by_depth_times_tan():
     assert model.vertices[:, 2].max() == pytest.approx(0.25)                 # the rim is the top
 
 
+def test_floor_fillet_curves_the_floor_up_into_the_wall_as_a_quarter_circle():
+    fillet = 0.03
+    shape = BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.05, floor_fillet=fillet)
+    model = procedural_bin(shape)
+    scene = _scene_mesh(model)
+    # Straight down at y = 0, a distance `gap` in from the +x wall (x = 0.2): the circle of radius f tangent
+    # to floor and wall is at height f - sqrt(f^2 - (f - gap)^2).
+    gaps = np.array([0.001, 0.005, 0.01, 0.02, 0.029, 0.04])
+    origins = np.column_stack([0.2 - gaps, np.zeros(len(gaps)), np.full(len(gaps), 1.0)])
+    heights = 1.0 - _cast(scene, origins, np.tile([0, 0, -1.0], (len(gaps), 1)))
+    expected = np.where(gaps < fillet, fillet - np.sqrt(fillet ** 2 - (fillet - np.minimum(gaps, fillet)) ** 2), 0)
+    np.testing.assert_allclose(heights, expected, atol=6e-4)  # six straight segments per quarter circle
+    # The flat floor ends where the fillet begins; the rim is unchanged.
+    assert np.abs(model.floor_polygon_xy).max(axis=0) == pytest.approx([0.2 - fillet, 0.15 - fillet])
+    assert np.abs(model.rim_polygon_xy).max(axis=0) == pytest.approx([0.2, 0.15])
+    # Never larger than the corner radius (it would fold the floor's corners), and 0 keeps the sharp edge.
+    capped = procedural_bin(BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.01, floor_fillet=0.03))
+    assert np.abs(capped.floor_polygon_xy).max(axis=0) == pytest.approx([0.19, 0.14])
+    sharp = procedural_bin(BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.05))
+    assert np.abs(sharp.floor_polygon_xy).max(axis=0) == pytest.approx([0.2, 0.15])
+    with pytest.raises(InputError, match="floor_fillet"):
+        BinShape(floor_fillet=-0.01)
+    # The randomizer draws fillets for moulded styles and records them.
+    drawn = [plan_scene(seed=seed).factors for seed in range(40)]
+    fillets = [f["floor_fillet"] for f in drawn if f["bin_style"] in ("drafted", "soft", "tray", "damaged")]
+    assert any(v > 0 for v in fillets) and all(0 <= v <= 0.04 for v in fillets)
+    assert all(f["floor_fillet"] in (0.0, None) for f in drawn if f["bin_style"] in ("box", "lattice"))
+
+
 def test_user_bin_meshes_from_shared(shared_dir):
     folder = shared_dir / "cad" / "bins"
     styles = set()

@@ -30,6 +30,9 @@ class BinShape:
     draft_deg : outward lean of the walls from vertical, degrees (0 = vertical walls); the opening is
         larger than the floor by depth * tan(draft) on every side.
     corner_radius : radius of the floor outline's corners, metres (0 = sharp).
+    floor_fillet : radius of the rounded edge where the floor meets the walls, metres (0 = sharp): moulded totes
+        have one, so the floor curves up into the walls instead of meeting them at a corner. At most the
+        corner radius and half the depth.
     wall, floor_thickness : metres.
     rim_width : flat rim standing out beyond the outer wall top, metres; lip_height : a skirt hanging down
         from the rim's outer edge, metres.
@@ -48,6 +51,7 @@ class BinShape:
     depth: float = 0.28
     draft_deg: float = 0.0
     corner_radius: float = 0.0
+    floor_fillet: float = 0.0
     wall: float = 0.02
     floor_thickness: float = 0.02
     rim_width: float = 0.0
@@ -73,7 +77,8 @@ class BinShape:
         if not 0.0 <= self.corner_radius <= min(self.length, self.width) / 2:
             raise InputError(f"bin corner radius must be between 0 and half the width "
                              f"({min(self.length, self.width) / 2:.3f} m), got {self.corner_radius!r}")
-        for name in ("rim_width", "lip_height", "rib_depth", "foot_height", "sag", "crush", "notch_depth"):
+        for name in ("rim_width", "lip_height", "rib_depth", "foot_height", "sag", "crush", "notch_depth",
+                     "floor_fillet"):
             if not (math.isfinite(getattr(self, name)) and 0.0 <= getattr(self, name) <= 0.5 * self.depth + 0.05):
                 raise InputError(f"bin {name} must be between 0 and {0.5 * self.depth + 0.05:.3f} m, "
                                  f"got {getattr(self, name)!r}")
@@ -182,9 +187,11 @@ def procedural_bin(shape: BinShape) -> Bin:
         return inner(z) + (shape.wall + extra) * normals
 
     lip = min(shape.lip_height, 0.5 * depth)
+    # No larger than the corner radius: a larger inward offset of the outline would fold the floor's corners.
+    fillet = min(shape.floor_fillet, shape.corner_radius, 0.5 * float(top.min()))
     rings = [  # (xy (M, 2), z (M,))
-        (inner(0.0), np.zeros(count)),                                    # 0 floor outline
-        (inner(top), top),                                                # 1 inner rim edge
+        *_fillet_rings(inner, normals, fillet),                            # floor outline (and the fillet)
+        (inner(top), top),                                                # inner rim edge
         (outer(top, shape.rim_width), top),                               # 2 rim outer edge
         (outer(top, shape.rim_width), top - lip),                         # 3 lip bottom
         (outer(top - lip), top - lip),                                    # 4 outer wall top
@@ -193,9 +200,10 @@ def procedural_bin(shape: BinShape) -> Bin:
     vertices = [np.column_stack([xy, z]) for xy, z in rings]
     vertices.append(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -shape.floor_thickness]]))
     vertices = np.concatenate(vertices)
-    centre_top, centre_bottom = 6 * count, 6 * count + 1
-    faces = [_fan(centre_top, 0, count)] + [_strip(k * count, (k + 1) * count, count) for k in range(5)]
-    faces.append(_fan(centre_bottom, 5 * count, count))
+    last = len(rings) - 1
+    centre_top, centre_bottom = len(rings) * count, len(rings) * count + 1
+    faces = [_fan(centre_top, 0, count)] + [_strip(k * count, (k + 1) * count, count) for k in range(last)]
+    faces.append(_fan(centre_bottom, last * count, count))
     meshes = [(vertices, np.concatenate(faces).astype(np.int64))]
     ground_z = -shape.floor_thickness
     meshes += _ribs(shape, tan, lip)
@@ -203,7 +211,7 @@ def procedural_bin(shape: BinShape) -> Bin:
         meshes += _feet(shape, ground_z)
         ground_z -= shape.foot_height
     vertices, faces = _merge(meshes)
-    hulls = _wall_hulls(inner, normals, depth)
+    hulls = _wall_hulls(inner, normals, depth) + _fillet_hulls(inner, normals, fillet)
     footprint = np.abs(vertices[:, :2]).max(axis=0)
     t = COLLISION_THICKNESS
     floor_box = ((0.0, 0.0, -t / 2), (float(footprint[0]) + t, float(footprint[1]) + t, t / 2))
@@ -212,7 +220,41 @@ def procedural_bin(shape: BinShape) -> Bin:
                outer_half_xy=(float(footprint[0]), float(footprint[1])),
                params={"inner_size": [shape.length, shape.width, depth], "wall": shape.wall, "style": "procedural",
                        "shape": shape.to_json()},
-               rim_polygon_xy=_dedupe(inner(depth)), floor_polygon_xy=_dedupe(inner(0.0)))
+               rim_polygon_xy=_dedupe(inner(depth)), floor_polygon_xy=_dedupe(inner(0.0) - fillet * normals))
+
+
+#: Rings of the floor-to-wall fillet (a quarter circle).
+FILLET_STEPS = 6
+
+
+def _fillet_rings(inner, normals: np.ndarray, fillet: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The rings from the flat floor's edge up the quarter circle of radius `fillet` to the wall (tangent to
+    the floor and, up to the draft, to the wall); one ring at the floor outline when fillet is 0."""
+    count = len(normals)
+    if fillet <= 0:
+        return [(inner(0.0), np.zeros(count))]
+    rings = []
+    for angle in np.linspace(0.0, math.pi / 2, FILLET_STEPS + 1):
+        z = fillet * (1 - math.cos(angle))
+        rings.append((inner(z) - fillet * (1 - math.sin(angle)) * normals, np.full(count, z)))
+    return rings
+
+
+def _fillet_hulls(inner, normals: np.ndarray, fillet: float, thickness: float = 0.05) -> list[np.ndarray]:
+    """Convex collision wedges under the fillet's chord (the arc itself is concave), so that parts rest on it
+    rather than sink into it; they stand at most 0.3 * fillet above the arc."""
+    if fillet <= 0:
+        return []
+    foot, top = inner(0.0) - fillet * normals, inner(fillet)
+    pieces = []
+    for i in range(len(normals)):
+        j = (i + 1) % len(normals)
+        near = [(*foot[k], 0.0) for k in (i, j)] + [(*top[k], fillet) for k in (i, j)]
+        far = [(*(top[k] + thickness * normals[k]), fillet) for k in (i, j)]
+        below = [(*(foot[k] + (fillet + thickness) * normals[k]), -0.01) for k in (i, j)]
+        below += [(*foot[k], -0.01) for k in (i, j)]
+        pieces.append(np.asarray(near + far + below))
+    return pieces
 
 
 def _wall_hulls(inner, normals: np.ndarray, depth: float, thickness: float = 0.05) -> list[np.ndarray]:

@@ -55,6 +55,8 @@ FACTORS = {
     "bin_depth": Factor("float", (0.02, 1.0), "0.12-0.45 m (trays 0.03-0.09)", "inner depth, m"),
     "draft_deg": Factor("float", (0.0, 30.0), "0 (box, lattice), else 2-20", "wall draft, degrees"),
     "corner_radius": Factor("float", (0.0, 0.5), "0-10 mm (box), else 5-80 mm", "floor corner radius, m"),
+    "floor_fillet": Factor("float", (0.0, 0.2), "0 (box, lattice; 35 %), else 5-40 mm, at most the corner radius",
+                           "rounded floor-to-wall edge, m"),
     "wall": Factor("float", (0.005, 0.1), "4-25 mm", "wall thickness, m"),
     "rim_width": Factor("float", (0.0, 0.1), "0-30 mm", "flat rim beyond the wall, m"),
     "lip_height": Factor("float", (0.0, 0.2), "0 (40 %), else up to 50 mm", "skirt under the rim, m"),
@@ -172,7 +174,11 @@ def _draw_shape(pick: _Picker, rng: np.random.Generator, style: str) -> BinShape
     notch_draw = rng.uniform(0.01, min(0.06, 0.4 * depth))
     notch = pick("notch_depth", notch_draw if style == "damaged" and rng.random() < 0.7 else 0.0)
     shape_seed = int(rng.integers(2 ** 31))
+    fillet_draw = rng.uniform(0.005, 0.04)  # drawn after everything above, so older factors keep their values
+    has_fillet = style not in ("box", "lattice") and rng.random() < 0.65
+    fillet = pick("floor_fillet", min(fillet_draw, radius) if has_fillet else 0.0)
     return BinShape(length=length, width=width, depth=depth, draft_deg=draft, corner_radius=min(radius, width / 2),
+                    floor_fillet=fillet,
                     wall=wall, rim_width=rim, lip_height=lip, num_ribs=ribs, foot_height=feet, sag=sag, crush=crush,
                     notch_depth=notch, shape_seed=shape_seed, style="lattice" if style == "lattice" else "solid",
                     name=f"procedural_{style}")
@@ -348,10 +354,11 @@ def plan_scene(*, seed: int, fixed: dict | None = None, bin=None, bin_units: str
     factors = {name: pick.values[name] for name in SCENE_FACTORS if name in pick.values}
     if kind == "flat_surface":
         factors.update(bin_style=None, bin_length=None, bin_width=None, bin_depth=None)
-    for name, value in zip(("draft_deg", "corner_radius", "wall", "rim_width", "lip_height", "num_ribs", "foot_height",
-                            "sag", "crush", "notch_depth"),
-                           (shape.draft_deg, shape.corner_radius, shape.wall, shape.rim_width, shape.lip_height,
-                            shape.num_ribs, shape.foot_height, shape.sag, shape.crush, shape.notch_depth)):
+    for name, value in zip(("draft_deg", "corner_radius", "floor_fillet", "wall", "rim_width", "lip_height",
+                            "num_ribs", "foot_height", "sag", "crush", "notch_depth"),
+                           (shape.draft_deg, shape.corner_radius, shape.floor_fillet, shape.wall, shape.rim_width,
+                            shape.lip_height, shape.num_ribs, shape.foot_height, shape.sag, shape.crush,
+                            shape.notch_depth)):
         if style in ("builtin", "mesh") or kind == "flat_surface":
             factors[name] = None                  # not a procedural bin: these do not apply
         else:
