@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # uncropped | evaluate | all (= uncropped, evaluate; the shipped model) | data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # floor | evaluate | all (= uncropped, floor, evaluate; the shipped model) | uncropped, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -104,12 +104,34 @@ if [[ $STEP == uncropped || $STEP == all ]]; then
     --gain 0 --tilt 0.1 --batch-size 12 --lr 2e-3 --max-minutes "${MINUTES5:-120}" --seed 0 --no-progress
   mkdir -p src/binseg/models
   # Shipped with the recommendation to localize the bin (segment's default follows it; docs/MODEL.md measures it).
-  "${PYTHON:-.venv/bin/python}" - "$DATA/u/run/best.pt" src/binseg/models/default.pt <<'PY'
+  "${PYTHON:-.venv/bin/python}" - "$DATA/u/run/best.pt" "$DATA/stage4.pt" <<'PY'
 import sys
 from binseg.network.checkpoint import load_checkpoint, save_checkpoint
 m = load_checkpoint(sys.argv[1])
 save_checkpoint(sys.argv[2], m.model, arch=m.arch, hyper=m.hyper, preprocess=m.preprocess, meta=dict(m.meta, localize=True))
 PY
+  cp "$DATA/stage4.pt" src/binseg/models/default.pt
+fi
+
+# Stage 5 (shipped): stage 4 with heights above the located bin floor as input (--height-input floor: the floor
+# is 0 in every scene, docs/MODEL.md), first on stage 4's data, then with more randomized scenes whose moulded
+# bins curve up into their walls (floor fillets).
+if [[ $STEP == floor || $STEP == all ]]; then
+  for i in "${!RPARTS[@]}"; do
+    for batch in "" b; do
+      seed=$((420 + i)); [[ $batch == b ]] && seed=$((440 + i))
+      "$BINSEG" simulate --randomize --out "$DATA/u2/train/$batch$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
+        --seed "$seed" --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+    done
+  done
+  FLOOR_ARGS=(--height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2
+              --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
+  "$BINSEG" train "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/floor/run" --init-from "$DATA/stage4.pt" \
+    "${FLOOR_ARGS[@]}" --lr 1e-3 --max-minutes "${MINUTES6:-25}" --seed 2
+  "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* --out "$DATA/floor/run2" \
+    --init-from "$DATA/floor/run/best.pt" "${FLOOR_ARGS[@]}" --lr 5e-4 --max-minutes "${MINUTES7:-75}" --seed 3
+  # --init-from carries stage 4's recommendation to localize the bin into the new model.
+  cp "$DATA/floor/run2/best.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then

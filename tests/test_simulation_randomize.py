@@ -162,9 +162,10 @@ def test_floor_fillet_curves_the_floor_up_into_the_wall_as_a_quarter_circle():
     # The flat floor ends where the fillet begins; the rim is unchanged.
     assert np.abs(model.floor_polygon_xy).max(axis=0) == pytest.approx([0.2 - fillet, 0.15 - fillet])
     assert np.abs(model.rim_polygon_xy).max(axis=0) == pytest.approx([0.2, 0.15])
-    # Never larger than the corner radius (it would fold the floor's corners), and 0 keeps the sharp edge.
-    capped = procedural_bin(BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.01, floor_fillet=0.03))
-    assert np.abs(capped.floor_polygon_xy).max(axis=0) == pytest.approx([0.19, 0.14])
+    # Larger than the corner radius: the flat floor's corners become sharp, never folded; 0 keeps the sharp edge.
+    wide = procedural_bin(BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.01, floor_fillet=0.06))
+    assert np.abs(wide.floor_polygon_xy).max(axis=0) == pytest.approx([0.14, 0.09])
+    assert _signed_area(wide.floor_polygon_xy) == pytest.approx(0.28 * 0.18)  # the inset rectangle, unfolded
     sharp = procedural_bin(BinShape(length=0.4, width=0.3, depth=0.2, corner_radius=0.05))
     assert np.abs(sharp.floor_polygon_xy).max(axis=0) == pytest.approx([0.2, 0.15])
     with pytest.raises(InputError, match="floor_fillet"):
@@ -172,7 +173,7 @@ def test_floor_fillet_curves_the_floor_up_into_the_wall_as_a_quarter_circle():
     # The randomizer draws fillets for moulded styles and records them.
     drawn = [plan_scene(seed=seed).factors for seed in range(40)]
     fillets = [f["floor_fillet"] for f in drawn if f["bin_style"] in ("drafted", "soft", "tray", "damaged")]
-    assert any(v > 0 for v in fillets) and all(0 <= v <= 0.04 for v in fillets)
+    assert any(v > 0 for v in fillets) and all(0 <= v <= 0.12 for v in fillets)
     assert all(f["floor_fillet"] in (0.0, None) for f in drawn if f["bin_style"] in ("box", "lattice"))
 
 

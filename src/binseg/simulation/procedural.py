@@ -31,8 +31,8 @@ class BinShape:
         larger than the floor by depth * tan(draft) on every side.
     corner_radius : radius of the floor outline's corners, metres (0 = sharp).
     floor_fillet : radius of the rounded edge where the floor meets the walls, metres (0 = sharp): moulded totes
-        have one, so the floor curves up into the walls instead of meeting them at a corner. At most the
-        corner radius and half the depth.
+        have one, so the floor curves up into the walls instead of meeting them at a corner. At most half the
+        depth; where it exceeds the corner radius the flat floor's corners are sharp.
     wall, floor_thickness : metres.
     rim_width : flat rim standing out beyond the outer wall top, metres; lip_height : a skirt hanging down
         from the rim's outer edge, metres.
@@ -187,10 +187,12 @@ def procedural_bin(shape: BinShape) -> Bin:
         return inner(z) + (shape.wall + extra) * normals
 
     lip = min(shape.lip_height, 0.5 * depth)
-    # No larger than the corner radius: a larger inward offset of the outline would fold the floor's corners.
-    fillet = min(shape.floor_fillet, shape.corner_radius, 0.5 * float(top.min()))
+    fillet = min(shape.floor_fillet, 0.5 * float(top.min()), 0.45 * min(shape.length, shape.width))
+
+    def inset(distance):  # the floor outline moved in by distance, its corners sharpening (never folding)
+        return _outline(half_x - distance, half_y - distance, max(shape.corner_radius - distance, 0.0))[0]
     rings = [  # (xy (M, 2), z (M,))
-        *_fillet_rings(inner, normals, fillet),                            # floor outline (and the fillet)
+        *_fillet_rings(inner, inset, base, fillet),                            # floor outline (and the fillet)
         (inner(top), top),                                                # inner rim edge
         (outer(top, shape.rim_width), top),                               # 2 rim outer edge
         (outer(top, shape.rim_width), top - lip),                         # 3 lip bottom
@@ -211,7 +213,7 @@ def procedural_bin(shape: BinShape) -> Bin:
         meshes += _feet(shape, ground_z)
         ground_z -= shape.foot_height
     vertices, faces = _merge(meshes)
-    hulls = _wall_hulls(inner, normals, depth) + _fillet_hulls(inner, normals, fillet)
+    hulls = _wall_hulls(inner, normals, depth) + _fillet_hulls(inner, inset, normals, fillet)
     footprint = np.abs(vertices[:, :2]).max(axis=0)
     t = COLLISION_THICKNESS
     floor_box = ((0.0, 0.0, -t / 2), (float(footprint[0]) + t, float(footprint[1]) + t, t / 2))
@@ -220,39 +222,38 @@ def procedural_bin(shape: BinShape) -> Bin:
                outer_half_xy=(float(footprint[0]), float(footprint[1])),
                params={"inner_size": [shape.length, shape.width, depth], "wall": shape.wall, "style": "procedural",
                        "shape": shape.to_json()},
-               rim_polygon_xy=_dedupe(inner(depth)), floor_polygon_xy=_dedupe(inner(0.0) - fillet * normals))
+               rim_polygon_xy=_dedupe(inner(depth)), floor_polygon_xy=_dedupe(inset(fillet)))
 
 
 #: Rings of the floor-to-wall fillet (a quarter circle).
 FILLET_STEPS = 6
 
 
-def _fillet_rings(inner, normals: np.ndarray, fillet: float) -> list[tuple[np.ndarray, np.ndarray]]:
+def _fillet_rings(inner, inset, base: np.ndarray, fillet: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """The rings from the flat floor's edge up the quarter circle of radius `fillet` to the wall (tangent to
     the floor and, up to the draft, to the wall); one ring at the floor outline when fillet is 0."""
-    count = len(normals)
+    count = len(base)
     if fillet <= 0:
         return [(inner(0.0), np.zeros(count))]
     rings = []
     for angle in np.linspace(0.0, math.pi / 2, FILLET_STEPS + 1):
         z = fillet * (1 - math.cos(angle))
-        rings.append((inner(z) - fillet * (1 - math.sin(angle)) * normals, np.full(count, z)))
+        rings.append((inset(fillet * (1 - math.sin(angle))) + (inner(z) - base), np.full(count, z)))
     return rings
 
 
-def _fillet_hulls(inner, normals: np.ndarray, fillet: float, thickness: float = 0.05) -> list[np.ndarray]:
+def _fillet_hulls(inner, inset, normals: np.ndarray, fillet: float, thickness: float = 0.05) -> list[np.ndarray]:
     """Convex collision wedges under the fillet's chord (the arc itself is concave), so that parts rest on it
     rather than sink into it; they stand at most 0.3 * fillet above the arc."""
     if fillet <= 0:
         return []
-    foot, top = inner(0.0) - fillet * normals, inner(fillet)
+    foot, top = inset(fillet), inner(fillet)
     pieces = []
     for i in range(len(normals)):
         j = (i + 1) % len(normals)
         near = [(*foot[k], 0.0) for k in (i, j)] + [(*top[k], fillet) for k in (i, j)]
         far = [(*(top[k] + thickness * normals[k]), fillet) for k in (i, j)]
-        below = [(*(foot[k] + (fillet + thickness) * normals[k]), -0.01) for k in (i, j)]
-        below += [(*foot[k], -0.01) for k in (i, j)]
+        below = [(*(top[k] + thickness * normals[k]), -0.01) for k in (i, j)] + [(*foot[k], -0.01) for k in (i, j)]
         pieces.append(np.asarray(near + far + below))
     return pieces
 

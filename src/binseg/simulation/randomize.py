@@ -55,7 +55,7 @@ FACTORS = {
     "bin_depth": Factor("float", (0.02, 1.0), "0.12-0.45 m (trays 0.03-0.09)", "inner depth, m"),
     "draft_deg": Factor("float", (0.0, 30.0), "0 (box, lattice), else 2-20", "wall draft, degrees"),
     "corner_radius": Factor("float", (0.0, 0.5), "0-10 mm (box), else 5-80 mm", "floor corner radius, m"),
-    "floor_fillet": Factor("float", (0.0, 0.2), "0 (box, lattice; 35 %), else 5-40 mm, at most the corner radius",
+    "floor_fillet": Factor("float", (0.0, 0.2), "0 (box, lattice; 30 %), else 5-120 mm, at most 0.4 x depth",
                            "rounded floor-to-wall edge, m"),
     "wall": Factor("float", (0.005, 0.1), "4-25 mm", "wall thickness, m"),
     "rim_width": Factor("float", (0.0, 0.1), "0-30 mm", "flat rim beyond the wall, m"),
@@ -174,9 +174,9 @@ def _draw_shape(pick: _Picker, rng: np.random.Generator, style: str) -> BinShape
     notch_draw = rng.uniform(0.01, min(0.06, 0.4 * depth))
     notch = pick("notch_depth", notch_draw if style == "damaged" and rng.random() < 0.7 else 0.0)
     shape_seed = int(rng.integers(2 ** 31))
-    fillet_draw = rng.uniform(0.005, 0.04)  # drawn after everything above, so older factors keep their values
-    has_fillet = style not in ("box", "lattice") and rng.random() < 0.65
-    fillet = pick("floor_fillet", min(fillet_draw, radius) if has_fillet else 0.0)
+    fillet_draw = rng.uniform(0.005, 0.12)  # drawn after everything above, so older factors keep their values
+    has_fillet = style not in ("box", "lattice") and rng.random() < 0.7
+    fillet = pick("floor_fillet", min(fillet_draw, 0.4 * depth) if has_fillet else 0.0)
     return BinShape(length=length, width=width, depth=depth, draft_deg=draft, corner_radius=min(radius, width / 2),
                     floor_fillet=fillet,
                     wall=wall, rim_width=rim, lip_height=lip, num_ribs=ribs, foot_height=feet, sag=sag, crush=crush,
