@@ -9,9 +9,11 @@ binseg.types for the old runs. NEW is whatever binseg runs now (the compiled ker
 binseg.projection._kernels when numba is installed). Every old and new call must give the same labels.
 
     nice -n 10 .venv/bin/python benchmarks/scale.py [--counts 300000 1000000 3000000 5000000] [--repeats 9]
-        [--fallback] [--candidates]
+        [--fallback] [--candidates] [--one-thread]
 
---candidates times the candidates for the winner of each cell (np.maximum.at, argsort + reduceat, lexsort,
+--one-thread adds the new code on one thread (BINSEG_THREADS=1: the compiled kernels without splitting the
+cloud over the cores) as a column, for the ratio of the threaded kernels; the CPU-clock table sums the
+threads, so it shows their cost, not their speed. --candidates times the candidates for the winner of each cell (np.maximum.at, argsort + reduceat, lexsort,
 torch's scatter_reduce) against the compiled kernel, at the largest count. --fallback adds the new code's numpy path (what runs without numba) as a third column. Peak memory is
 tracemalloc's peak over one segment() call (numpy's allocations, not torch's own), above the input cloud.
 Needs nothing outside the repository (the scene is binseg.synthetic's).
@@ -164,6 +166,20 @@ def numpy_fallback():
         _kernels._STATE["kernels"] = saved
 
 
+@contextlib.contextmanager
+def one_thread():
+    """The new code with its kernels on one thread (what ran before they were split over the cores)."""
+    saved = os.environ.get("BINSEG_THREADS")
+    os.environ["BINSEG_THREADS"] = "1"
+    try:
+        yield
+    finally:
+        if saved is None:
+            del os.environ["BINSEG_THREADS"]
+        else:
+            os.environ["BINSEG_THREADS"] = saved
+
+
 # --- candidates for the winner of each cell --------------------------------------------------------------
 
 def _winner_candidates():
@@ -287,7 +303,8 @@ def _cpu_clock():
 
 
 def run(segmenter, points, variant):
-    context = {"old": old_path, "new": contextlib.nullcontext, "fallback": numpy_fallback}[variant]
+    context = {"old": old_path, "new": contextlib.nullcontext, "fallback": numpy_fallback,
+               "one_thread": one_thread}[variant]
     with context():
         return segmenter.segment(points)
 
@@ -346,6 +363,8 @@ def main() -> None:
     parser.add_argument("--counts", type=int, nargs="+", default=[300_000, 1_000_000, 3_000_000, 5_000_000])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--fallback", action="store_true", help="also time the new code's numpy path")
+    parser.add_argument("--one-thread", action="store_true",
+                        help="also time the new code with its kernels on one thread (BINSEG_THREADS=1)")
     parser.add_argument("--candidates", action="store_true",
                         help="also time the candidates for the winner of each cell at the largest count")
     parser.add_argument("--localize", action="store_true",
@@ -360,10 +379,11 @@ def main() -> None:
     warm_ms = (time.perf_counter() - start) * 1e3
     segmenter = Segmenter.load(localize=args.localize)  # the stages of #12: projection to back-map
     config = segmenter.preprocess_config
-    variants = ("old", "new", "fallback") if args.fallback else ("old", "new")
+    variants = ("old", "new") + (("fallback",) if args.fallback else ()) + (("one_thread",) if args.one_thread else ())
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} at start; new path {'compiled (numba)' if compiled else 'numpy (no numba)'}, "
-          f"kernels loaded in {warm_ms:.0f} ms; shipped model, torch, frame {config.frame_size}, pixel size rule "
+          f"kernels loaded in {warm_ms:.0f} ms, split over {_kernels.num_parts(10 ** 9)} threads; shipped model, "
+          f"torch, frame {config.frame_size}, pixel size rule "
           f"{config.pixel_size_rule} from {config.pixel_size * 1e3:g} mm; median of {args.repeats} calls per clock")
     results = {}
     for num_points in args.counts:
@@ -384,6 +404,13 @@ def main() -> None:
     if args.candidates:
         points = bin_cloud(max(args.counts)).reshape(-1, 3)
         compare_candidates(points, segmenter.segment(points).prepared.depth_map.grid, args.repeats)
+    if args.one_thread:
+        print("\nthe kernels on one thread → split over the cores (one / split), wall ms: project, back-map, "
+              "around the network, whole")
+        for num_points, (shape, grid, medians, memory) in results.items():
+            one, new = medians["wall"]["one_thread"], medians["wall"]["new"]
+            print(f"  {shape[0] * shape[1]:>9,}: " + "; ".join(cell(one[key], new[key]) for key in
+                                                            ("project", "back_map", "around", "segment_total")))
     if args.fallback:
         print("\nnew code without numba (numpy path), wall ms: project / back-map / around the network / whole; "
               "peak MB")

@@ -261,3 +261,46 @@ def test_is_valid_is_computed_once_and_read_only():
     assert cloud.is_valid.tolist() == [True, False]
     with pytest.raises(ValueError):
         cloud.is_valid[0] = False
+
+
+@pytest.fixture
+def split_over_threads(monkeypatch):
+    """The kernels split even small clouds over 3 threads (as they split millions of points over the cores)."""
+    monkeypatch.setenv("BINSEG_THREADS", "3")
+    monkeypatch.setattr(_kernels, "MIN_POINTS_PER_THREAD", 100)
+    monkeypatch.setattr(_kernels, "MIN_POINTS_PER_CELL", 0)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", range(4))
+def test_projection_split_over_threads_equals_the_reference(seed, split_over_threads):
+    points, grid = awkward_cloud(seed, num=3000 + 517 * seed)
+    assert _kernels.num_parts(len(points), grid.num_cells) == 3
+    depth, winner, point_cell = reference_projection(points, grid)
+    result = cloud_to_depth(points, grid)
+    assert np.array_equal(result.winner, winner) and np.array_equal(result.point_cell, point_cell)
+    assert np.array_equal(result.depth, depth, equal_nan=True)
+    labels = np.random.default_rng(seed).integers(0, 2, grid.num_cells).astype(np.uint8)
+    assert np.array_equal(cells_to_labels(labels, result.point_cell),
+                          np.where(point_cell >= 0, labels[np.maximum(point_cell, 0)], 0))
+
+
+@needs_numba
+def test_ties_across_thread_parts_go_to_the_larger_index(split_over_threads):
+    # Every cell's points are spread over all three parts at one height (and signed zeros): the last wins.
+    grid = Grid(origin_xy=(0.0, 0.0), pixel_size=1.0, shape=(5, 10))
+    cells = np.tile(np.arange(50), 40)
+    heights = np.where(np.arange(len(cells)) % 2 == 0, 0.0, -0.0)
+    points = np.column_stack([cells % 10, cells // 10, heights]).astype(np.float32)
+    result = cloud_to_depth(points, grid)
+    assert np.array_equal(result.winner.ravel(), np.arange(50) + 39 * 50)
+    winners_height = points[result.winner.ravel(), 2]
+    assert np.array_equal(result.depth.ravel().view(np.uint32), winners_height.view(np.uint32))
+
+
+@needs_numba
+@pytest.mark.parametrize("num", [20_000, 150_000])
+def test_robust_extent_split_over_threads_equals_numpy(num, split_over_threads):
+    points = _strayed_bin(num, num)
+    finite = np.isfinite(points).all(axis=1)
+    assert _robust_extent_compiled(points, KERNELS, finite) == _robust_extent_numpy(points[finite])

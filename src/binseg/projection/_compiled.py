@@ -58,15 +58,28 @@ def _keep_highest(flat, point_cell, first_index, top, winner):
 
 
 @_jit
-def project(flat, origin_x, origin_y, pixel_size, rows, cols, top, winner, point_cell):
+def project(flat, origin_x, origin_y, pixel_size, rows, cols, top, winner, point_cell, first_index):
     """cloud_to_depth in one pass over flat (the (3 N,) view of the (N, 3) points), a chunk at a time:
-    the chunk's cells (vectorized), then its points' heights into their cells (scalar)."""
+    the chunk's cells (vectorized), then its points' heights into their cells (scalar). first_index : the
+    index of flat's first point in the whole cloud (a part of it projected on its own thread)."""
     num_points = point_cell.shape[0]
     for start in range(0, num_points, CHUNK):
         stop = min(start + CHUNK, num_points)
         # Slices, not index offsets: LLVM vectorizes a loop that starts at 0 (see the module docstring).
         _cells_of(flat[3 * start:3 * stop], origin_x, origin_y, pixel_size, rows, cols, point_cell[start:stop])
-        _keep_highest(flat[3 * start:3 * stop], point_cell[start:stop], start, top, winner)
+        _keep_highest(flat[3 * start:3 * stop], point_cell[start:stop], first_index + start, top, winner)
+
+
+@_jit
+def merge_parts(tops, winners, top, winner, start, stop):
+    """Cells start..stop of the parts' maps (tops, winners: (P, num_cells), parts in index order) into top and
+    winner, as one pass over the whole cloud would have left them: the highest point wins, and a tie goes to
+    the later part, whose points have the larger indices."""
+    for cell in range(start, stop):
+        for part in range(tops.shape[0]):
+            if winners[part, cell] >= 0 and tops[part, cell] >= top[cell]:
+                top[cell] = tops[part, cell]
+                winner[cell] = winners[part, cell]
 
 
 @_jit

@@ -37,7 +37,8 @@ def _build():
     from binseg.projection import _compiled
 
     return {name: getattr(_compiled, name)
-            for name in ("project", "finite_rows", "every_nth_true", "coarse_bounds", "cells_to_labels")}
+            for name in ("project", "merge_parts", "finite_rows", "every_nth_true", "coarse_bounds",
+                         "cells_to_labels")}
 
 
 def get() -> dict | None:
@@ -53,6 +54,45 @@ def get() -> dict | None:
                         kernels = None
                 _STATE["kernels"] = kernels
     return _STATE["kernels"]
+
+
+#: A cloud is split over threads only from this many points a thread (below, starting threads costs more than
+#: it saves), and only when it has several points a cell (each thread keeps a map of the whole grid).
+MIN_POINTS_PER_THREAD = 500_000
+MIN_POINTS_PER_CELL = 4
+
+
+def num_parts(num_points: int, num_cells: int = 0) -> int:
+    """How many threads the kernels split num_points over: one per core (at most 4), fewer for small clouds,
+    1 with BINSEG_THREADS=1."""
+    limit = int(os.environ.get("BINSEG_THREADS", "0") or 0) or min(4, len(os.sched_getaffinity(0))
+                                                                    if hasattr(os, "sched_getaffinity")
+                                                                    else os.cpu_count() or 1)
+    parts = min(limit, num_points // MIN_POINTS_PER_THREAD)
+    if num_cells and MIN_POINTS_PER_CELL:
+        parts = min(parts, num_points // (MIN_POINTS_PER_CELL * num_cells))
+    return max(1, parts)
+
+
+def run_parts(function, bounds) -> list:
+    """function(start, stop) for each consecutive pair of bounds, on threads (the kernels release the GIL),
+    in order; the results in order."""
+    pairs = list(zip(bounds[:-1], bounds[1:]))
+    if len(pairs) == 1:
+        return [function(*pairs[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with _LOCK:
+        if _STATE.get("pool_size", 0) < len(pairs):
+            _STATE["pool"] = ThreadPoolExecutor(max_workers=len(pairs), thread_name_prefix="binseg-projection")
+            _STATE["pool_size"] = len(pairs)
+        pool = _STATE["pool"]
+    return [future.result() for future in [pool.submit(function, int(a), int(b)) for a, b in pairs]]
+
+
+def part_bounds(num_items: int, parts: int) -> np.ndarray:
+    """parts + 1 increasing bounds from 0 to num_items, splitting it as evenly as whole chunks allow."""
+    return np.linspace(0, num_items, parts + 1).astype(np.int64)
 
 
 def warm_up() -> bool:

@@ -152,6 +152,18 @@ def _robust_extent_numpy(xy: np.ndarray) -> tuple[float, float, float, float]:
     return float(x.min()), float(x.max()), float(y.min()), float(y.max())
 
 
+def _merge_bounds(counts: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-part coarse counts (P, C) and boxes (P, C, 4: x min, x max, y min, y max; unset where a part's count
+    is 0) -> the whole cloud's (C,) counts and (C, 4) boxes."""
+    if len(counts) == 1:
+        return counts[0], bounds[0]
+    has = (counts > 0)[..., None]
+    low = np.where(has, bounds, np.inf).min(axis=0)
+    high = np.where(has, bounds, -np.inf).max(axis=0)
+    merged = np.stack([low[:, 0], high[:, 1], low[:, 2], high[:, 3]], axis=1).astype(bounds.dtype)
+    return counts.sum(axis=0), merged
+
+
 def _robust_extent_compiled(points: np.ndarray, kernels: dict,
                             finite: np.ndarray | None = None) -> tuple[float, float, float, float]:
     """robust_extent of the finite rows of (N, 3) float32 / float64 points (finite: their finite_rows, if
@@ -176,10 +188,18 @@ def _robust_extent_compiled(points: np.ndarray, kernels: dict,
         sample = points[index, :2]
     low, span, cell, num_cells = _coarse_grid(sample.astype(np.float64), num_points)
     dtype = points.dtype.type
-    counts = np.zeros(num_cells * num_cells, dtype=np.int64)
-    bounds = np.empty((num_cells * num_cells, 4), dtype=points.dtype)
-    kernels["coarse_bounds"](flat, dtype(low[0] - span), dtype(low[1] - span), dtype(1 / cell), dtype(num_cells),
-                             dtype(0), dtype(-1), num_cells, counts, bounds)
+    parts = _kernels.num_parts(len(points))
+    part_counts = np.zeros((parts, num_cells * num_cells), dtype=np.int64)
+    part_bounds = np.empty((parts, num_cells * num_cells, 4), dtype=points.dtype)
+    point_bounds = _kernels.part_bounds(len(points), parts)
+
+    def coarse_part(start, stop):
+        part = int(np.searchsorted(point_bounds, start, side="right")) - 1
+        kernels["coarse_bounds"](flat[3 * start:3 * stop], dtype(low[0] - span), dtype(low[1] - span), dtype(1 / cell),
+                                 dtype(num_cells), dtype(0), dtype(-1), num_cells, part_counts[part], part_bounds[part])
+
+    _kernels.run_parts(coarse_part, point_bounds)
+    counts, bounds = _merge_bounds(part_counts, part_bounds)
     groups, is_scene_group = _scene_groups(counts, num_cells, num_points)
     scene = bounds[(counts > 0) & is_scene_group[groups]]
     return (float(scene[:, 0].min()), float(scene[:, 1].max()), float(scene[:, 2].min()),
