@@ -693,11 +693,16 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     with np.errstate(invalid="ignore"):
         wall = _close(np.isfinite(above) & (above >= level))
     fx, fy = grid.cell_centres()
-    coarse_cell = coarse.cells_of(np.column_stack([np.tile(fx, len(fy)), np.repeat(fy, len(fx))])).reshape(grid.shape)
     core = _erode(region, 1)
     if not core.any():
         core = region
-    seed = (coarse_cell >= 0) & core.ravel()[np.maximum(coarse_cell, 0)]
+    # The coarse cell of each fine one, per column and per row (the grids are axis-aligned): Grid.cells_of
+    # on every fine centre would cost a pass over the whole fine image.
+    coarse_col = coarse.cells_of(np.column_stack([fx, np.full(len(fx), coarse.origin_xy[1])]))
+    coarse_row = coarse.cells_of(np.column_stack([np.full(len(fy), coarse.origin_xy[0]), fy])) // coarse.shape[1]
+    seed = np.zeros(grid.shape, dtype=bool)
+    cols_in, rows_in = np.flatnonzero(coarse_col >= 0), np.flatnonzero(coarse_row >= 0)
+    seed[np.ix_(rows_in, cols_in)] = core[np.ix_(coarse_row[rows_in], coarse_col[cols_in])]
     outside = _unseen_outside(image.top, fine_pixel)
     num, labels = cv2.connectedComponents((np.isfinite(above) & ~wall).view(np.uint8), connectivity=4)
     seed_counts = np.bincount(labels[seed & ~wall], minlength=num)
@@ -832,19 +837,40 @@ def _fill_holes_in_surfaces(top: np.ndarray, *, steps: int) -> np.ndarray:
     `steps` times: a dropout on a rim top fills in from all round, while a shadow along a wall (measured
     on one side only) stays empty, so the first rim cell past it still marks the edge."""
     height = top.astype(np.float32)
+    measured = np.isfinite(height)
+    if measured.all() or steps < 1:
+        return height.astype(np.float64)
     ring = np.ones((3, 3), np.float32)
     ring[1, 1] = 0
-    for _ in range(steps):
-        measured = np.isfinite(height)
-        if measured.all():
+    count = cv2.filter2D(measured.astype(np.float32), -1, ring, borderType=cv2.BORDER_CONSTANT)
+    total = cv2.filter2D(np.where(measured, height, 0).astype(np.float32), -1, ring, borderType=cv2.BORDER_CONSTANT)
+    grow = ~measured & (count >= 5)
+    height[grow] = total[grow] / count[grow]
+    # Later passes: only cells next to the ones just filled can have gained a neighbour (after the first
+    # pass few cells fill, on a large image mostly empty), so they gather their 8 neighbours on a
+    # NaN-padded copy instead of filtering the whole image again.
+    rows, cols = height.shape
+    padded = np.full((rows + 2, cols + 2), np.nan, np.float32)
+    padded[1:-1, 1:-1] = height
+    flat = padded.ravel()
+    inner = np.zeros(padded.shape, dtype=bool)
+    inner[1:-1, 1:-1] = True
+    inner = inner.ravel()
+    width = cols + 2
+    offsets = np.array([-width - 1, -width, -width + 1, -1, 1, width - 1, width, width + 1])
+    filled = np.flatnonzero(np.pad(grow, 1).ravel())
+    for _ in range(steps - 1):
+        if not len(filled):
             break
-        count = cv2.filter2D(measured.astype(np.float32), -1, ring, borderType=cv2.BORDER_CONSTANT)
-        total = cv2.filter2D(np.where(measured, height, 0).astype(np.float32), -1, ring, borderType=cv2.BORDER_CONSTANT)
-        grow = ~measured & (count >= 5)
-        if not grow.any():
-            break
-        height = np.where(grow, total / np.maximum(count, 1), height)
-    return height.astype(np.float64)
+        candidates = np.unique((filled[:, None] + offsets).ravel())
+        candidates = candidates[inner[candidates] & ~np.isfinite(flat[candidates])]
+        around = flat[candidates[:, None] + offsets]
+        seen = np.isfinite(around)
+        number = seen.sum(axis=1)
+        take = number >= 5
+        filled = candidates[take]
+        flat[filled] = np.where(seen[take], around[take], 0).sum(axis=1, dtype=np.float32) / number[take]
+    return padded[1:-1, 1:-1].astype(np.float64)
 
 
 def _rounded_hull(mask: np.ndarray, grid: Grid, radius: float, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -853,30 +879,33 @@ def _rounded_hull(mask: np.ndarray, grid: Grid, radius: float, step: float) -> t
     nearest sample and normal)."""
     hull = _mask_outline(mask, grid)
     hull = hull if polygon_area(hull) > 0 else hull[::-1]
-    samples, normals = [], []
-    count = len(hull)
-    for k in range(count):
-        start, end = hull[k], hull[(k + 1) % count]
-        direction = end - start
-        length = float(np.linalg.norm(direction))
-        if length < 1e-9:
-            continue
-        direction /= length
-        normal = np.array([direction[1], -direction[0]])  # CCW: outward is to the right
-        t = np.arange(0.0, length, step)
-        samples.append(start + t[:, None] * direction + radius * normal)
-        normals.append(np.repeat(normal[None], len(t), axis=0))
-        following = hull[(k + 2) % count] - end
-        following /= max(float(np.linalg.norm(following)), 1e-9)
-        angle_a = np.arctan2(normal[1], normal[0])
-        next_normal = np.array([following[1], -following[0]])
-        turn = (np.arctan2(next_normal[1], next_normal[0]) - angle_a) % (2 * np.pi)
-        # At least one ray per 2 degrees: the rays fan out of the corner and meet the rim far apart.
-        angles = angle_a + np.arange(0.0, turn, min(step / max(radius, 1e-6), np.radians(2.0)))
-        arc = np.column_stack([np.cos(angles), np.sin(angles)])
-        samples.append(end + radius * arc)
-        normals.append(arc)
-    return np.concatenate(samples), np.concatenate(normals)
+    # All sides at once (one hull has a few dozen; a loop over them cost more than the rays).
+    direction = np.roll(hull, -1, axis=0) - hull
+    length = np.linalg.norm(direction, axis=1)
+    keep = length >= 1e-9
+    start, end = hull[keep], np.roll(hull, -1, axis=0)[keep]
+    direction, length = direction[keep] / length[keep, None], length[keep]
+    normal = np.column_stack([direction[:, 1], -direction[:, 0]])   # CCW: outward is to the right
+    # Each side's samples, then the arc round its end corner to the next kept side's normal.
+    per_side = np.ceil(length / step).astype(np.int64)      # as np.arange(0, length, step)
+    side = np.repeat(np.arange(len(start)), per_side)
+    t = (np.arange(len(side)) - np.repeat(np.cumsum(per_side) - per_side, per_side)) * step
+    angle_a = np.arctan2(normal[:, 1], normal[:, 0])
+    next_normal = np.roll(normal, -1, axis=0)
+    turn = (np.arctan2(next_normal[:, 1], next_normal[:, 0]) - angle_a) % (2 * np.pi)
+    # At least one ray per 2 degrees: the rays fan out of the corner and meet the rim far apart.
+    angle_step = min(step / max(radius, 1e-6), np.radians(2.0))
+    per_arc = np.ceil(turn / angle_step).astype(np.int64)
+    corner = np.repeat(np.arange(len(start)), per_arc)
+    angles = angle_a[corner] + (np.arange(len(corner)) - np.repeat(np.cumsum(per_arc) - per_arc, per_arc)) * angle_step
+    arc = np.column_stack([np.cos(angles), np.sin(angles)])
+    side_samples = start[side] + t[:, None] * direction[side] + radius * normal[side]
+    arc_samples = end[corner] + radius * arc
+    # Interleave: side k's samples, then corner k's arc.
+    order = np.argsort(np.concatenate([side * 2, corner * 2 + 1]), kind="stable")
+    samples = np.concatenate([side_samples, arc_samples])[order]
+    normals = np.concatenate([normal[side], arc])[order]
+    return samples, normals
 
 
 def _ray_to_hull(origins: np.ndarray, directions: np.ndarray, points: np.ndarray) -> np.ndarray:
