@@ -2,7 +2,7 @@
 randomized simulated scans.
 
     PYTHONPATH=src python benchmarks/localization.py [--scenes 30] [--sim 40 [--sim-cache DIR] [--sim-seed S]
-        [--sim-resolution 320]] [--no-timing]
+        [--sim-resolution 320]] [--no-timing] [--reference OLD_BIN_PY]
 
 Accuracy: floor plane within 1 degree and 5 mm (over the rim outline), interior outline (rim level)
 within 1 cm (symmetric Hausdorff distance to the truth), and the right kind (bin / flat surface; a flat
@@ -12,12 +12,17 @@ standing over it can be placed by no detection); the whole-rim distance is print
 --scenes: random_tote_scene(seed), seeds 0..scenes-1 (binseg.localization.scenes).
 --sim N: N randomized simulator scans (binseg.simulation, randomize=True, random parts, 320 x 320,
   (--sim-resolution) 4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
-  "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns."""
+  "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns.
+--reference FILE: another version of binseg/localization/bin.py (e.g. `git show main:src/binseg/localization/bin.py
+  > /tmp/bin_main.py`), timed beside the current detect_bin on the same clouds (alternating, medians and their
+  ratio) and judged on the same scenes: before/after in one run."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -117,7 +122,7 @@ def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTI
             yield f"sim {first_seed + scene}.{index}", points, read_bin_truth(record), record["factors"]
 
 
-def segment_timing(repeats: int, resolution: int = 548) -> None:
+def segment_timing(repeats: int, resolution: int = 548, reference=None) -> None:
     """What localizing adds to Segmenter.segment: whole segment() calls with --localize and with the same
     roi given (--roi: the same grid and network work, no detection; an uncropped randomized scan fits no
     frame whole), alternating, median of `repeats` each, on one randomized simulated scan of
@@ -131,7 +136,7 @@ def segment_timing(repeats: int, resolution: int = 548) -> None:
     localized = Segmenter.load(None, localize=True)
     for segmenter in (plain, localized):
         segmenter.segment(points)
-    times = {"plain": [], "localize": [], "detect_bin": []}
+    times = {"plain": [], "localize": [], "detect_bin": [], "reference": []}
     for _ in range(repeats):
         for name, segmenter in (("plain", plain), ("localize", localized)):
             start = time.perf_counter()
@@ -140,26 +145,51 @@ def segment_timing(repeats: int, resolution: int = 548) -> None:
         start = time.perf_counter()
         detect_bin(points)
         times["detect_bin"].append((time.perf_counter() - start) * 1e3)
-    median = {k: float(np.median(v)) for k, v in times.items()}
+        if reference is not None:
+            start = time.perf_counter()
+            reference(points)
+            times["reference"].append((time.perf_counter() - start) * 1e3)
+    median = {k: float(np.median(v)) if v else float("nan") for k, v in times.items()}
     finite = int(np.isfinite(points).all(axis=-1).sum())
     print(f"Segmenter.segment on a {resolution} x {resolution} randomized scan ({finite:,d} points), median of "
           f"{repeats}: --roi {median['plain']:.1f} ms, --localize {median['localize']:.1f} ms (adds "
-          f"{median['localize'] - median['plain']:.1f} ms); detect_bin alone {median['detect_bin']:.1f} ms")
+          f"{median['localize'] - median['plain']:.1f} ms); detect_bin alone {median['detect_bin']:.1f} ms"
+          + (f" (reference {median['reference']:.1f} ms, {median['reference'] / median['detect_bin']:.2f}x)"
+             if reference is not None else ""))
 
 
-def timing(repeats: int) -> None:
+def load_reference(path: Path):
+    """detect_bin of another version of binseg/localization/bin.py (a file), loaded as its own module."""
+    spec = importlib.util.spec_from_file_location("_reference_bin", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file runs
+    spec.loader.exec_module(module)
+    return module.detect_bin
+
+
+def timing(repeats: int, reference=None) -> None:
     rng = np.random.default_rng(0)
     base = make_tote_scene(ToteScene(spacing=0.002, num_parts=10, seed=1))
+    detectors = {"detect_bin": detect_bin} if reference is None else {"detect_bin": detect_bin, "reference": reference}
     for num in (300_000, 3_000_000):
         points = _resample(base, num, rng)
-        detect_bin(points)
-        times = []
+        times = {name: [] for name in detectors}
+        for detector in detectors.values():
+            detector(points)
         for _ in range(repeats):
-            start = time.perf_counter()
-            detection = detect_bin(points)
-            times.append((time.perf_counter() - start) * 1e3)
-        print(f"{num:>9,d} points: detect_bin median {np.median(times):.1f} ms (min {min(times):.1f}); "
-              f"stages {detection.diagnostics['timings_ms']}")
+            for name, detector in detectors.items():   # alternating: both see the same load
+                start = time.perf_counter()
+                detection = detector(points)
+                times[name].append((time.perf_counter() - start) * 1e3)
+                if name == "detect_bin":
+                    stages = detection.diagnostics["timings_ms"]
+        line = (f"{num:>9,d} points: detect_bin median {np.median(times['detect_bin']):.1f} ms "
+                f"(min {min(times['detect_bin']):.1f}); stages {stages}")
+        if reference is not None:
+            ratio = np.median(times["reference"]) / np.median(times["detect_bin"])
+            line += (f"; reference median {np.median(times['reference']):.1f} ms (min {min(times['reference']):.1f}),"
+                     f" {ratio:.2f}x faster now")
+        print(line)
 
 
 def real_pictures(folder: Path, phoxi: Path = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "phoxi") -> None:
@@ -188,32 +218,49 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-timing", action="store_true")
     parser.add_argument("--verbose", action="store_true")
+    parser.add_argument("--reference", type=Path, default=None, metavar="BIN_PY",
+                        help="another version of binseg/localization/bin.py, timed and judged beside the current one")
     parser.add_argument("--real-pictures", type=Path, default=None, metavar="DIR",
                         help="also write DIR/localization_phoxi_<i>.png for the shared real PhoXi scans (the docs' "
                              "pictures; a dev set, nothing is fitted to them)")
     args = parser.parse_args()
     if args.real_pictures is not None:
         real_pictures(args.real_pictures)
+    reference = None if args.reference is None else load_reference(args.reference)
     if not args.no_timing:
-        timing(args.repeats)
-        segment_timing(args.repeats)
-    passed = 0
+        timing(args.repeats, reference)
+        segment_timing(args.repeats, reference=reference)
+    passed, reference_passed = 0, 0
     for seed in range(args.scenes):
         scene = random_tote_scene(seed)
-        detection = detect_bin(make_tote_scene(scene))
+        points = make_tote_scene(scene)
+        detection = detect_bin(points)
         ok, angle, height, outline = judge(detection, bin_truth(scene))
         passed += ok
-        print(f"scene {seed:3d}: {detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
-              f"outline {outline * 1e3:6.1f} mm {'ok' if ok else 'FAIL'}")
+        line = (f"scene {seed:3d}: {detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
+                f"outline {outline * 1e3:6.1f} mm {'ok' if ok else 'FAIL'}")
+        if reference is not None:
+            before = judge(reference(points), bin_truth(scene))
+            reference_passed += before[0]
+            line += f"  (reference: outline {before[3] * 1e3:6.1f} mm {'ok' if before[0] else 'FAIL'})"
+        print(line)
     if args.scenes:
-        print(f"procedural: {passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})")
+        print(f"procedural: {passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})"
+              + (f"; reference {reference_passed} of {args.scenes}" if reference is not None else ""))
     if args.sim:
         passed, passed_strict, times, reasons = 0, 0, [], {}
+        reference_passed, reference_times = 0, []
         for name, points, truth, factors in simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed):
             start = time.perf_counter()
             detection = detect_bin(points)
             times.append((time.perf_counter() - start) * 1e3)
             ok, angle, height, outline = judge(detection, truth, points)
+            if reference is not None:
+                start = time.perf_counter()
+                old = reference(points)
+                reference_times.append((time.perf_counter() - start) * 1e3)
+                before = judge(old, truth, points)
+                reference_passed += before[0]
             strict = judge(detection, truth)
             passed += ok
             passed_strict += strict[0]
@@ -223,6 +270,8 @@ def main() -> None:
             line = (f"{name}: {truth['kind'][:4]}->{detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
                     f"outline {outline * 1e3:6.1f} mm (whole rim {strict[3] * 1e3:6.1f} mm) "
                     f"{'ok' if ok else 'FAIL: ' + reason}  {times[-1]:.0f} ms")
+            if reference is not None:
+                line += f"  (reference: outline {before[3] * 1e3:6.1f} mm {'ok' if before[0] else 'FAIL'})"
             if args.verbose:
                 line += "  " + " ".join(f"{k}={factors[k]}" for k in ("bin_style", "sensor", "support", "tilt_deg")
                                          if k in factors)
@@ -230,7 +279,9 @@ def main() -> None:
         print(f"simulated: {passed} of {len(times)} scans within 1 deg / 5 mm / 1 cm on the rim the scan sees "
               f"({passed / len(times):.0%}; {passed_strict} on the whole rim), failures by first failing "
               f"criterion {reasons}, detect_bin median {np.median(times):.1f} ms per {args.sim_resolution} x "
-              f"{args.sim_resolution} scan")
+              f"{args.sim_resolution} scan"
+              + (f"; reference {reference_passed} of {len(times)}, median {np.median(reference_times):.1f} ms"
+                 if reference is not None else ""))
 
 
 if __name__ == "__main__":
