@@ -624,10 +624,12 @@ class _Outline:
 def _near_points(points: np.ndarray, low, high, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
     flat = flat[:: max(1, len(flat) // (4 * max_points))]
+    x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
     with np.errstate(invalid="ignore"):
-        near = ((flat[:, 0] >= low[0]) & (flat[:, 0] <= high[0]) & (flat[:, 1] >= low[1]) & (flat[:, 1] <= high[1])
-                & np.isfinite(flat[:, 2]))
-    return flat[near][:: max(1, int(near.sum()) // max_points)].astype(np.float64)
+        near = (x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1]) & np.isfinite(z)
+    # The strided indices first: copying every near point only to drop most of them costs a pass.
+    index = np.flatnonzero(near)
+    return flat[index[:: max(1, len(index) // max_points)]].astype(np.float64)
 
 
 def _running_median(position: np.ndarray, values: np.ndarray, valid: np.ndarray, half_width: float,
@@ -670,7 +672,8 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     high = np.array([x[cs.max()], y[rs.max()]]) + pixel
     flat = points.reshape(-1, 3)
     # The rim height from the detection subsample (already at hand), then one pass over the cloud.
-    sample = sample_points[np.all((sample_points[:, :2] >= low - 0.05) & (sample_points[:, :2] <= high + 0.05), axis=1)]
+    sx, sy = sample_points[:, 0], sample_points[:, 1]
+    sample = sample_points[(sx >= low[0] - 0.05) & (sx <= high[0] + 0.05) & (sy >= low[1] - 0.05) & (sy <= high[1] + 0.05)]
     rim_guess = float(np.percentile(plane_height(plane, sample), 95)) if len(sample) > 20 else 0.5
     # Search width: a wall drafted MAX_DRAFT_DEG from `level` to the rim, parts lying against it, wall
     # and rim tops, two cells.
