@@ -862,11 +862,16 @@ def _fill_holes_in_surfaces(top: np.ndarray, *, steps: int) -> np.ndarray:
     width = cols + 2
     offsets = np.array([-width - 1, -width, -width + 1, -1, 1, width - 1, width, width + 1])
     filled = np.flatnonzero(np.pad(grow, 1).ravel())
+    mark = np.zeros(len(flat), dtype=bool)
     for _ in range(steps - 1):
         if not len(filled):
             break
-        candidates = np.unique((filled[:, None] + offsets).ravel())
-        candidates = candidates[inner[candidates] & ~np.isfinite(flat[candidates])]
+        # Marks, not np.unique: a pass over a boolean image costs less than hashing the neighbours.
+        mark[:] = False
+        mark[(filled[:, None] + offsets).ravel()] = True
+        mark &= inner
+        candidates = np.flatnonzero(mark)
+        candidates = candidates[~np.isfinite(flat[candidates])]
         around = flat[candidates[:, None] + offsets]
         seen = np.isfinite(around)
         number = seen.sum(axis=1)
