@@ -124,12 +124,16 @@ if [[ $STEP == floor || $STEP == all ]]; then
         --seed "$seed" --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
     done
   done
+  for i in "${!RTEST[@]}"; do  # held out: other parts in scenes of the same randomizer, fillets included
+    "$BINSEG" simulate --randomize --out "$DATA/u2/test/$i-${RTEST[$i]}" --workpiece "${RTEST[$i]}" \
+      --seed $((990 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
   FLOOR_ARGS=(--height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2
               --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
   "$BINSEG" train "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/floor/run" --init-from "$DATA/stage4.pt" \
     "${FLOOR_ARGS[@]}" --lr 1e-3 --max-minutes "${MINUTES6:-25}" --seed 2
   "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* --out "$DATA/floor/run2" \
-    --init-from "$DATA/floor/run/best.pt" "${FLOOR_ARGS[@]}" --lr 5e-4 --max-minutes "${MINUTES7:-75}" --seed 3
+    --init-from "$DATA/floor/run/best.pt" "${FLOOR_ARGS[@]}" --lr 5e-4 --max-minutes "${MINUTES7:-70}" --seed 3
   # --init-from carries stage 4's recommendation to localize the bin into the new model.
   cp "$DATA/floor/run2/best.pt" src/binseg/models/default.pt
 fi
@@ -143,7 +147,7 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen u/test; do
+  for set in test unseen u/test u2/test; do
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
   if [ -d ../shared/real/phoxi ]; then

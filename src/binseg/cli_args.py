@@ -68,7 +68,7 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser, defaults: dict | N
                        help=f"k of blur-k hole filling ({shown(lambda c: c.fill_kernel)})")
     group.add_argument("--height-input", choices=HEIGHT_INPUTS, default=None,
                        help="network input: standardized heights (the paper), or metric heights above the median "
-                            "(relative) or above the dominant horizontal plane (support) "
+                            "(relative), the dominant horizontal plane (support) or the located bin floor (floor) "
                             f"({shown(lambda c: c.height_input)})")
     add_roi_argument(group)
 

@@ -28,7 +28,7 @@ class PreprocessConfig:
     spike_height : a cell this many metres above (or below) all its valid neighbours is a stray point's and
         becomes a hole before filling (filling.remove_spikes); None keeps every cell.
     height_input : how heights become the network input, one of framing.HEIGHT_INPUTS ("standardized": the
-        paper's; "relative" and "support": metric heights, see binseg.framing.encode_heights).
+        paper's; "relative", "support" and "floor": metric heights, see binseg.framing.encode_heights).
     standardize_over : "grid" (the statistics of the grid pixels; padding set to 0) or "frame" (the paper:
         the whole zero-padded frame, padding included as height 0; `binseg train --recipe paper`).
     """
