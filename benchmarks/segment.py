@@ -135,8 +135,15 @@ def main() -> None:
     print(f"localization (as the model recommends): {'on' if segmenter.localize else 'off'}")
     if args.compare_model is not None:
         # Each model as `segment` runs it (its own localization recommendation), alternating, same scan.
-        pair = {"new": Segmenter.load(args.model), "old": Segmenter.load(args.compare_model)}
+        from binseg.localization import Cell, detect_bin
+
+        # A fixed cell measured once (`binseg cell`, here from this scan): no detection per scan.
+        cell = Cell.from_detection(detect_bin(points))
+        pair = {"new": Segmenter.load(args.model), "old": Segmenter.load(args.compare_model),
+                "new_cell": Segmenter.load(args.model, cell=cell)}
         medians = {name: time_segmenter(seg, points, args.repeats)["segment_total"] for name, seg in pair.items()}
+        print(f"torch whole pipeline with a measured cell (--cell, no detection per scan): new "
+              f"{medians['new_cell']:.1f} ms; new with a cell / old = {medians['new_cell'] / medians['old']:.2f}x")
         print(f"torch whole pipeline: new {medians['new']:.1f} ms (localize {'on' if pair['new'].localize else 'off'})"
               f", old {args.compare_model} {medians['old']:.1f} ms (localize "
               f"{'on' if pair['old'].localize else 'off'}); new / old = {medians['new'] / medians['old']:.2f}x "

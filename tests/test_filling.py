@@ -101,3 +101,21 @@ def test_spikes_become_holes_and_anything_two_cells_wide_stays():
     assert depth[2, 2] == 3.0  # the input is not modified
     filled, _ = fill_holes(out, kernel=3)
     assert abs(float(filled[2, 2]) - 0.10) < 1e-6  # the spike's cell takes the floor's height
+
+
+def test_spikes_equal_a_brute_force_window_scan():
+    from binseg.filling import remove_spikes
+
+    rng = np.random.default_rng(4)
+    depth = rng.normal(0.1, 0.03, (23, 31)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = np.nan
+    depth[rng.random(depth.shape) < 0.03] = 0.5  # strays, some at the border
+    out = remove_spikes(depth, height=0.05)
+    expected = depth.copy()
+    for r, c in zip(*np.nonzero(np.isfinite(depth))):
+        window = depth[max(r - 3, 0):r + 4, max(c - 3, 0):c + 4].copy()
+        window[min(r, 3), min(c, 3)] = np.nan  # the cell itself
+        others = window[np.isfinite(window)]
+        if others.size == 0 or depth[r, c] > others.max() + 0.05 or depth[r, c] < others.min() - 0.05:
+            expected[r, c] = np.nan
+    np.testing.assert_array_equal(out, expected)

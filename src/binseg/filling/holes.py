@@ -28,14 +28,16 @@ def remove_spikes(depth: np.ndarray, *, height: float, radius: int = 3) -> np.nd
     >>> int(np.isnan(remove_spikes(d, height=0.05)).sum()), float(remove_spikes(d, height=5.0)[3, 3])
     (1, 2.0)
     """
-    from scipy import ndimage
-
     depth = np.asarray(depth, dtype=np.float32)
     valid = np.isfinite(depth)
-    ring = np.ones((2 * radius + 1, 2 * radius + 1), bool)
-    ring[radius, radius] = False
-    highest = ndimage.maximum_filter(np.where(valid, depth, -np.inf), footprint=ring, mode="constant", cval=-np.inf)
-    lowest = ndimage.minimum_filter(np.where(valid, depth, np.inf), footprint=ring, mode="constant", cval=np.inf)
+    ring = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    ring[radius, radius] = 0
+    # OpenCV's dilate / erode are the max / min filters over the ring (10x faster than scipy.ndimage's with a
+    # footprint), with the outside of the map as -inf / +inf: it neither raises nor lowers a neighbourhood.
+    highest = cv2.dilate(np.where(valid, depth, -np.inf).astype(np.float32), ring,
+                         borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
+    lowest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), ring,
+                       borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
     with np.errstate(invalid="ignore"):
         spike = valid & ((depth > highest + height) | (depth < lowest - height) | ~np.isfinite(highest))
     if not spike.any() or np.array_equal(spike, valid):  # lone cells only: nothing to tell a spike from
