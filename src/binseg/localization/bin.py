@@ -947,6 +947,9 @@ STEP_BIAS = 0.4
 #: Running medians along the outline, metres of hull: a wide one as the reference against which edges
 #: further than OUTLIER_DISTANCE from it are dropped (flying pixels, parts), then a narrow one.
 WIDE_WINDOW, NARROW_WINDOW, OUTLIER_DISTANCE = 0.04, 0.015, 0.015
+#: ... and the windows hold at least this many fine cells of outline: on a coarse scan (a cell of 8-10 mm)
+#: a 15 mm window holds one ray's cell, and the outline would follow each ray's quantization and noise.
+WIDE_CELLS, NARROW_CELLS = 8.0, 5.0
 
 
 def _running_mean(position: np.ndarray, values: np.ndarray, half_width: float, period: float) -> np.ndarray:
@@ -978,13 +981,15 @@ def _polygon_from_offsets(curve: np.ndarray, normals: np.ndarray, offsets: np.nd
         return np.concatenate([[0.0], np.cumsum(gaps)[:-1]]), float(gaps.sum())
 
     position, period = arc_length(np.zeros(len(curve)))
-    reference = _running_median(position, np.where(valid, offsets, 0.0), valid, WIDE_WINDOW / 2, period)
+    fine_pixel = step / 0.75
+    wide, narrow = max(WIDE_WINDOW, WIDE_CELLS * fine_pixel), max(NARROW_WINDOW, NARROW_CELLS * fine_pixel)
+    reference = _running_median(position, np.where(valid, offsets, 0.0), valid, wide / 2, period)
     position, period = arc_length(reference)
     # Inward only: parts and flying pixels pull edges in; a corner of the rim stands out of the median.
     kept = valid & (offsets >= reference - OUTLIER_DISTANCE)
     if kept.sum() >= 10:
         valid = kept
-    profile = _running_median(position, np.where(valid, offsets, 0.0), valid, NARROW_WINDOW / 2, period)
+    profile = _running_median(position, np.where(valid, offsets, 0.0), valid, narrow / 2, period)
     outline = curve + normals * profile[:, None]
     # Samples where fewer than half the rays within the support window saw an edge (a few flying pixels
     # in a gap must not hold the outline in).
