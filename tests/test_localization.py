@@ -283,3 +283,20 @@ def test_cell_command_says_so_when_there_is_no_bin(tmp_path, capsys):
     assert main(["cell", "--empty", str(tmp_path / "table.npy"), "--out", str(tmp_path / "cell.json")]) == 0
     assert "no bin: flat work surface" in capsys.readouterr().out
     assert read_cell(tmp_path / "cell.json").kind == "flat_surface"
+
+
+def test_outline_smoothing_drops_one_ray_edge_on_a_coarse_image():
+    """On a coarse fine image (9 mm cells, a ray every 13.5 mm) one ray whose edge stands 8 mm out (a flying
+    pixel at rim height) must not move the outline: the running median spans at least 5 cells (three rays;
+    a median of three drops one outlier). A 15 mm window held the one ray and kept the bump."""
+    from binseg.localization.bin import _polygon_from_offsets
+
+    fine_pixel = 0.009
+    angle = np.arange(0.0, 2 * np.pi, 1.5 * fine_pixel / 0.2)            # circle of radius 0.2 m
+    normals = np.column_stack([np.cos(angle), np.sin(angle)])
+    curve = 0.2 * normals
+    offsets = np.zeros(len(curve))
+    offsets[10] = 0.008
+    polygon = _polygon_from_offsets(curve, normals, offsets, 0.75 * fine_pixel)
+    radius = np.linalg.norm(polygon, axis=1)
+    assert radius.max() < 0.2 + 0.001
