@@ -367,6 +367,8 @@ def main() -> None:
                         help="also time the new code with its kernels on one thread (BINSEG_THREADS=1)")
     parser.add_argument("--candidates", action="store_true",
                         help="also time the candidates for the winner of each cell at the largest count")
+    parser.add_argument("--model", default=None, help="checkpoint (default: the shipped model); a model whose "
+                        "input is the height above the bin floor locates the bin in every scan, --localize or not")
     parser.add_argument("--localize", action="store_true",
                         help="include bin localization (the shipped model recommends it; its own cost is measured "
                              "by benchmarks/localization.py and benchmarks/segment.py)")
@@ -377,13 +379,13 @@ def main() -> None:
     start = time.perf_counter()
     compiled = _kernels.warm_up()
     warm_ms = (time.perf_counter() - start) * 1e3
-    segmenter = Segmenter.load(localize=args.localize)  # the stages of #12: projection to back-map
+    segmenter = Segmenter.load(args.model, localize=args.localize)  # the stages of #12: projection to back-map
     config = segmenter.preprocess_config
     variants = ("old", "new") + (("fallback",) if args.fallback else ()) + (("one_thread",) if args.one_thread else ())
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
           f"{os.getloadavg()[0]:.1f} at start; new path {'compiled (numba)' if compiled else 'numpy (no numba)'}, "
-          f"kernels loaded in {warm_ms:.0f} ms, split over {_kernels.num_parts(10 ** 9)} threads; shipped model, "
-          f"torch, frame {config.frame_size}, pixel size rule "
+          f"kernels loaded in {warm_ms:.0f} ms, split over {_kernels.num_parts(10 ** 9)} threads; model {segmenter.info.get('path')}, "
+          f"input {config.height_input}, localize {segmenter.localize}, torch, frame {config.frame_size}, pixel size rule "
           f"{config.pixel_size_rule} from {config.pixel_size * 1e3:g} mm; median of {args.repeats} calls per clock")
     results = {}
     for num_points in args.counts:

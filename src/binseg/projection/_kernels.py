@@ -58,7 +58,7 @@ def get() -> dict | None:
 
 #: A cloud is split over threads only from this many points a thread (below, starting threads costs more than
 #: it saves), and only when it has several points a cell (each thread keeps a map of the whole grid).
-MIN_POINTS_PER_THREAD = 500_000
+MIN_POINTS_PER_THREAD = 1_500_000
 MIN_POINTS_PER_CELL = 4
 
 
