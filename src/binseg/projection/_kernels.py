@@ -75,19 +75,22 @@ def num_parts(num_points: int, num_cells: int = 0) -> int:
 
 
 def run_parts(function, bounds) -> list:
-    """function(start, stop) for each consecutive pair of bounds, on threads (the kernels release the GIL),
-    in order; the results in order."""
+    """function(part, start, stop) for each consecutive pair of bounds, on threads (the kernels release the
+    GIL); the results in part order."""
     pairs = list(zip(bounds[:-1], bounds[1:]))
     if len(pairs) == 1:
-        return [function(*pairs[0])]
+        return [function(0, int(pairs[0][0]), int(pairs[0][1]))]
     from concurrent.futures import ThreadPoolExecutor
 
     with _LOCK:
         if _STATE.get("pool_size", 0) < len(pairs):
+            if "pool" in _STATE:
+                _STATE["pool"].shutdown(wait=False)
             _STATE["pool"] = ThreadPoolExecutor(max_workers=len(pairs), thread_name_prefix="binseg-projection")
             _STATE["pool_size"] = len(pairs)
         pool = _STATE["pool"]
-    return [future.result() for future in [pool.submit(function, int(a), int(b)) for a, b in pairs]]
+    futures = [pool.submit(function, part, int(a), int(b)) for part, (a, b) in enumerate(pairs)]
+    return [future.result() for future in futures]
 
 
 def part_bounds(num_items: int, parts: int) -> np.ndarray:

@@ -193,8 +193,7 @@ def _robust_extent_compiled(points: np.ndarray, kernels: dict,
     part_bounds = np.empty((parts, num_cells * num_cells, 4), dtype=points.dtype)
     point_bounds = _kernels.part_bounds(len(points), parts)
 
-    def coarse_part(start, stop):
-        part = int(np.searchsorted(point_bounds, start, side="right")) - 1
+    def coarse_part(part, start, stop):
         kernels["coarse_bounds"](flat[3 * start:3 * stop], dtype(low[0] - span), dtype(low[1] - span), dtype(1 / cell),
                                  dtype(num_cells), dtype(0), dtype(-1), num_cells, part_counts[part], part_bounds[part])
 

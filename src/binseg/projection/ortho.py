@@ -52,14 +52,13 @@ def _cloud_to_depth_compiled(points: np.ndarray, grid: Grid, kernels: dict) -> D
     winners = winner[None] if parts == 1 else np.full((parts, num_cells), -1, dtype=np.int64)
     bounds = _kernels.part_bounds(len(points), parts)
 
-    def project_part(start, stop):
-        part = int(np.searchsorted(bounds, start, side="right")) - 1
+    def project_part(part, start, stop):
         kernels["project"](flat[3 * start:3 * stop], grid.origin_xy[0], grid.origin_xy[1], grid.pixel_size, rows,
                            cols, tops[part], winners[part], point_cell[start:stop], start)
 
     _kernels.run_parts(project_part, bounds)
     if parts > 1:
-        _kernels.run_parts(lambda start, stop: kernels["merge_parts"](tops, winners, top, winner, start, stop),
+        _kernels.run_parts(lambda _, start, stop: kernels["merge_parts"](tops, winners, top, winner, start, stop),
                            _kernels.part_bounds(num_cells, parts))
     top[winner < 0] = np.nan
     return DepthMap(depth=top.reshape(grid.shape), grid=grid, winner=winner.reshape(grid.shape),
@@ -124,7 +123,7 @@ def cells_to_labels(cell_labels: np.ndarray, point_cell: np.ndarray, *, outside_
     table[:-1], table[-1] = cell_labels, outside_label
     labels = np.empty(len(point_cell), dtype=np.uint8)
     bounds = _kernels.part_bounds(len(point_cell), _kernels.num_parts(len(point_cell)))
-    largest = max(_kernels.run_parts(lambda start, stop: kernels["cells_to_labels"](
+    largest = max(_kernels.run_parts(lambda _, start, stop: kernels["cells_to_labels"](
         table, point_cell[start:stop], labels[start:stop]), bounds))
     if largest >= len(cell_labels):  # as numpy's indexing would
         raise IndexError(f"point_cell holds cell {largest}, but there are only {len(cell_labels)} cells")
