@@ -269,7 +269,8 @@ def add_localize_arguments(parser) -> None:
                             "(ignored with --cell or --roi; default: as the model recommends, which the shipped "
                             "model does)")
     group.add_argument("--no-localize", dest="localize", action="store_false",
-                       help="segment the whole view, even with a model that recommends localization")
+                       help="segment the whole view, even with a model that recommends localization (a model "
+                            "whose input is the height above the bin floor still locates the floor)")
 
 
 def _check_options(backend: str, num_threads: int | None) -> None:
