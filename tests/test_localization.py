@@ -300,3 +300,27 @@ def test_outline_smoothing_drops_one_ray_edge_on_a_coarse_image():
     polygon = _polygon_from_offsets(curve, normals, offsets, 0.75 * fine_pixel)
     radius = np.linalg.norm(polygon, axis=1)
     assert radius.max() < 0.2 + 0.001
+
+
+@pytest.mark.parametrize("num_parts", [0, 6])
+def test_a_shadow_across_the_wall_to_the_view_edge_is_no_way_out_of_the_bin(num_parts):
+    """An arm over the bin shadows a 10 cm band from the bin's middle across its wall and the table to the
+    view's edge. Were that band a way out, the bin's water would drain through it: without parts the
+    outline then lost the shadowed half's rim (3 cm off), with parts the bin was taken for a flat surface.
+    Unseen cells between measured ones are unknown, not lower than around them: the bin is whole."""
+    scene = ToteScene(num_parts=num_parts, spacing=0.004, hole_fraction=0.0, seed=4)
+    points = make_tote_scene(scene)
+    shadow = (np.abs(points[:, 0] - 0.05) < 0.05) & (points[:, 1] > 0.0)
+    points[shadow] = np.nan
+    _check_against_truth(detect_bin(points), scene)
+
+
+def test_data_hull_is_the_convex_hull_of_the_measured_cells():
+    from binseg.localization.bin import _data_hull
+
+    measured = np.zeros((9, 12), dtype=bool)
+    measured[[1, 7, 4], [2, 3, 10]] = True          # a triangle's corners
+    hull = _data_hull(measured)
+    assert hull[4, 4] and hull[4, 9] and hull[2, 3]                  # inside
+    assert not hull[0, 0] and not hull[8, 11] and not hull[1, 8]    # outside
+    assert hull[measured].all()

@@ -278,17 +278,34 @@ def _erode(mask: np.ndarray, iterations: int = 1, kernel=_SQUARE, border: int = 
                      borderValue=border).astype(bool)
 
 
-def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03) -> np.ndarray:
+def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03,
+                    beyond_data: bool = False) -> np.ndarray:
     """(rows, cols) bool: wide regions without data that reach the image edge (beyond the field of view or
     the working range, the shadow of a table edge). They lead out of the view. Gaps narrower than
-    min_width (metres) do not, nor do enclosed ones: a shadow inside a wall must not open the bin."""
+    min_width (metres) do not, nor do enclosed ones: a shadow inside a wall must not open the bin.
+    beyond_data: only their cells outside the convex hull of the measured cells (see _candidates)."""
     missing = ~np.isfinite(height)
     radius = max(2, int(np.ceil(min_width / 2 / pixel)))
     core = _erode(missing, radius, border=1)   # beyond the image there is no data either
     padded = np.pad(core, 1, constant_values=True)
     num, labels = cv2.connectedComponents(padded.view(np.uint8), connectivity=4)
     reached = (labels == labels[0, 0])[1:-1, 1:-1] & core
-    return _dilate(reached, radius) & missing
+    outside = _dilate(reached, radius) & missing
+    if beyond_data and not missing.all():
+        outside &= ~_data_hull(~missing)
+    return outside
+
+
+def _data_hull(measured: np.ndarray) -> np.ndarray:
+    """(rows, cols) bool: the cells inside the convex hull of the measured cells (the hull of each row's
+    first and last measured cell: the same hull, from far fewer points)."""
+    rows = np.flatnonzero(measured.any(axis=1))
+    first = np.argmax(measured[rows], axis=1)
+    last = measured.shape[1] - 1 - np.argmax(measured[rows, ::-1], axis=1)
+    ends = np.column_stack([np.concatenate([first, last]), np.concatenate([rows, rows])]).astype(np.int32)
+    out = np.zeros(measured.shape, np.uint8)
+    cv2.fillConvexPoly(out, cv2.convexHull(ends), 1)
+    return out.astype(bool) | measured
 
 
 def _mask_outline(mask: np.ndarray, grid: Grid) -> np.ndarray:
@@ -356,10 +373,11 @@ def _hull_mask(mask: np.ndarray) -> np.ndarray:
     return out.astype(bool) | mask
 
 
-def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int) -> np.ndarray:
+def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: bool = False) -> np.ndarray:
     """top with each cell without data (not an exit) given the highest height around it, grown in from
     the measured cells `steps` times: a shadow beside a wall or a dropout on a rim takes the wall's height,
-    a blotch on a floor the floor's. Cells still without data after that stay NaN."""
+    a blotch on a floor the floor's. Cells still without data after that stay NaN, or with fill_all take
+    the height of the nearest cell filled (one distance transform instead of many more steps)."""
     height = np.where(exits, np.nan, top).astype(np.float32)
     for _ in range(steps):
         missing = ~np.isfinite(height) & ~exits
@@ -367,6 +385,15 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int) -> np.ndarr
             break
         grown = cv2.dilate(np.where(np.isfinite(height), height, -np.inf).astype(np.float32), _SQUARE)
         height = np.where(missing & np.isfinite(grown), grown, height)
+    known = np.isfinite(height)
+    rest = ~known & ~exits
+    if fill_all and rest.any() and known.any():
+        # Each source (known) cell gets its own label; every other cell the label of its nearest source.
+        _, labels = cv2.distanceTransformWithLabels((~known).view(np.uint8), cv2.DIST_L2, 5,
+                                                    labelType=cv2.DIST_LABEL_PIXEL)
+        value = np.zeros(int(labels.max()) + 1, dtype=np.float32)
+        value[labels[known]] = height[known]
+        height[rest] = value[labels[rest]]
     return height
 
 
@@ -466,9 +493,13 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
     pixel = grid.pixel_size
     rows, cols = grid.shape
     measured = np.isfinite(image.top)
-    # Cells without data take the height around them (a shadow or a dropout is no way out of a bin);
-    # wide unseen regions at the view's edge, and what is still unknown after a few cells, are.
-    filled = _fill_missing(image.top, outside, steps=max(3, int(np.ceil(0.05 / pixel))))
+    # Cells without data take the height around them: a shadow or a dropout is no way out of a bin, however
+    # wide. An arm over the bin shadows floor and rim together, and that shadow can reach the image edge;
+    # were it a way out, the bin's water would drain through it and only a pocket beside the arm would
+    # stay. So the ways out are the unseen regions beyond the data (outside the convex hull of the
+    # measured cells: beyond the field of view or the working range); what lies between measured cells is
+    # unknown, and unknown is taken as no lower than around it.
+    filled = _fill_missing(image.top, outside, steps=max(3, int(np.ceil(0.05 / pixel))), fill_all=True)
     spill = _pooled_spill_heights(filled, outside | ~np.isfinite(filled))
     with np.errstate(invalid="ignore"):
         water = np.where(np.isfinite(filled), spill - filled, 0.0)
@@ -1048,7 +1079,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     is_flat = _flat_cells(image.mean, pixel, noise=max(plane_tolerance, 4.0 * noise))
     min_cells = max(30, int(min_area / pixel ** 2 / 10))
     centre = _view_centre(points, sample)
-    outside = _unseen_outside(image.top, pixel)
+    outside = _unseen_outside(image.top, pixel, beyond_data=True)
     candidates = _candidates(image, is_flat, outside, centre, tolerance=tolerance, level=level,
                              min_area=min_area, min_cells=min_cells, seed=seed)
     timings["candidates"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
