@@ -134,7 +134,7 @@ def main() -> None:
               f"GPU time (target < 100 ms on this CPU: {'met' if total < 100 else 'NOT met'})")
     print(f"localization (as the model recommends): {'on' if segmenter.localize else 'off'}")
     if args.compare_model is not None:
-        # Each model as `segment` runs it (its own localization recommendation), alternating, same scan.
+        # Each model as `segment` runs it (its own localization recommendation), one after the other, same scan.
         from binseg.localization import Cell, detect_bin
 
         # A fixed cell measured once (`binseg cell`, here from this scan): no detection per scan.

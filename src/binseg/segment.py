@@ -184,20 +184,19 @@ class Segmenter:
         timings = {}
         if region is None:
             region = self.cell
-        located = _NOT_TRIED
-        if region is None and self.localize and self.preprocess_config.roi is None:
-            located = _located_bin(cloud)
-            region = located
-            timings["localize"] = (time.perf_counter() - start) * 1e3
         config = self.preprocess_config
-        floor_plane = None
-        if region is None and config.height_input == "floor":
-            # The model's input is the height above the bin floor: it needs the floor even when the interior
-            # is not imposed (--no-localize, a roi).
-            if located is _NOT_TRIED:
-                located = _located_bin(cloud)
-                timings["localize"] = (time.perf_counter() - start) * 1e3
-            floor_plane = None if located is None else located.floor_plane
+        imposes_interior = self.localize and config.roi is None
+        located = _NOT_TRIED
+        # A model whose input is the height above the bin floor needs the floor even where the interior is not
+        # imposed (--no-localize, a roi).
+        if region is None and (imposes_interior or config.height_input == "floor"):
+            located = _located_bin(cloud)
+            timings["localize"] = (time.perf_counter() - start) * 1e3
+            if imposes_interior:
+                region = located
+        floor_plane = None  # the region's own floor serves when there is a region
+        if region is None and located is not _NOT_TRIED and located is not None:
+            floor_plane = located.floor_plane
         try:
             result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane)
         except GridSizeError as error:

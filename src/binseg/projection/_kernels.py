@@ -65,9 +65,10 @@ MIN_POINTS_PER_CELL = 4
 def num_parts(num_points: int, num_cells: int = 0) -> int:
     """How many threads the kernels split num_points over: one per core (at most 4), fewer for small clouds,
     1 with BINSEG_THREADS=1."""
-    limit = int(os.environ.get("BINSEG_THREADS", "0") or 0) or min(4, len(os.sched_getaffinity(0))
-                                                                    if hasattr(os, "sched_getaffinity")
-                                                                    else os.cpu_count() or 1)
+    # The CPUs this process may run on, as binseg.segment.available_cores (not imported: projection sits
+    # below segment).
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    limit = int(os.environ.get("BINSEG_THREADS") or 0) or min(4, cores)
     parts = min(limit, num_points // MIN_POINTS_PER_THREAD)
     if num_cells and MIN_POINTS_PER_CELL:
         parts = min(parts, num_points // (MIN_POINTS_PER_CELL * num_cells))
