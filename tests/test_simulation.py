@@ -23,7 +23,8 @@ from binseg.simulation.dataset import parse_shard  # noqa: E402
 from binseg.simulation.noise import NoiseModel  # noqa: E402
 from binseg.simulation.physics import DropPhysics  # noqa: E402
 from binseg.simulation.scene import camera_for_bin, fill_counts, render_scan  # noqa: E402
-from binseg.simulation.workpieces import builtin_workpiece, load_workpiece, random_workpiece, workpiece_from_mesh  # noqa: E402
+from binseg.simulation.workpieces import (builtin_workpiece, load_workpiece, random_flat_workpiece,  # noqa: E402
+                                         random_workpiece, workpiece_from_mesh)
 from binseg.types import IGNORE, WORKPIECE  # noqa: E402
 
 IDEAL = NoiseModel()
@@ -44,7 +45,7 @@ def _pose(x=0.0, y=0.0, z=0.005):
 
 def test_builtins_are_listed_and_build():
     assert len(list_bins()) >= 7 and {"paper_small", "paper_large", "lattice_box"} <= set(list_bins())
-    names = [n for n in list_workpieces() if n != "random"]
+    names = [n for n in list_workpieces() if not n.startswith("random")]
     assert len(names) == 12
     for name in names:
         part = builtin_workpiece(name)
@@ -62,6 +63,36 @@ def test_random_shapes_cover_every_kind():
         assert part.name == f"random:{kind}" and 0.0015 <= part.extents.min() and part.extents.max() <= 0.21
     with pytest.raises(InputError, match="random shape kind must be one of"):
         random_workpiece(rng, "torus")
+
+
+def test_random_flat_parts_are_large_flat_and_bounded_by_the_bin():
+    rng = np.random.default_rng(4)
+    for kind in ("plate", "carton", "bent_sheet"):
+        for _ in range(5):
+            part = random_flat_workpiece(rng, kind, max_size=0.2)
+            length, width, thin = np.sort(part.extents)[::-1]
+            assert part.name == f"random_flat:{kind}" and 0.08 - 1e-9 <= length <= 0.2 + 1e-6
+            assert thin <= 0.09 + 1e-9 and part.params["kind"] == kind and part.mass > 0
+            if kind == "plate":  # a sheet: its thickness is the smallest extent, 1.5-10 mm
+                assert 0.0015 - 1e-9 <= thin <= 0.01 + 1e-9 and thin == pytest.approx(part.params["size"][2])
+    # The same stream draws the same parts; max_size never lifts the floor of the sizes.
+    first = random_flat_workpiece(np.random.default_rng(9))
+    assert np.array_equal(first.vertices, random_flat_workpiece(np.random.default_rng(9)).vertices)
+    assert np.sort(random_flat_workpiece(np.random.default_rng(9), max_size=0.01).extents)[-1] == pytest.approx(0.08)
+    with pytest.raises(InputError, match="random flat part kind must be one of"):
+        random_flat_workpiece(rng, "sphere")
+
+
+def test_random_flat_scene_fits_the_bin_and_records_each_part():
+    scans = simulate_scene(bin="euro_eighth", workpiece="random_flat", num_parts=3, noise="ideal", seed=2,
+                           resolution=48, scans_per_scene=1)
+    parts = scans[0].meta["parts"]
+    assert len(parts) == 3 and all(p["workpiece"].startswith("random_flat:") and "shape" in p for p in parts)
+    narrow = min(builtin_bin("euro_eighth").inner_size[:2])
+    for record in parts:  # every longest side within 80 % of the bin's narrow side (or the 80 mm floor)
+        size = record["shape"].get("size", record["shape"].get("extents"))
+        assert max(size[:2]) <= max(0.8 * narrow, 0.08) + 1e-6
+    assert (scans[0].labels == 1).any()
 
 
 def test_fill_counts_rise_and_end_full():

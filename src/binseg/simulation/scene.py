@@ -20,7 +20,8 @@ from binseg.io.layout import Scan
 from binseg.simulation.bins import Bin, resolve_bin
 from binseg.simulation.noise import NoiseModel, apply_noise, resolve_noise
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION, Camera, RayScene, camera_rays, look_down_camera
-from binseg.simulation.workpieces import RANDOM_NAME, Workpiece, random_workpiece, resolve_workpiece
+from binseg.simulation.workpieces import (RANDOM_FLAT_NAME, RANDOM_FLAT_SIZE, RANDOM_NAME, RANDOM_NAMES, Workpiece,
+                                          random_flat_workpiece, random_workpiece, resolve_workpiece)
 from binseg.types import BACKGROUND, IGNORE, SEMANTIC_CLASSES, UNITS, WORKPIECE
 
 _SEMANTIC_ID = {name: value for value, name in SEMANTIC_CLASSES.items()}
@@ -148,10 +149,21 @@ def render_meshes(statics: list, parts: list[Workpiece], poses: list[np.ndarray]
             "ideal_depth": ideal, "depth": depth}
 
 
-def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator) -> list[Workpiece]:
+def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator, bin: Bin) -> list[Workpiece]:
     if workpiece == RANDOM_NAME:
         return [random_workpiece(rng) for _ in range(num_parts)]
+    if workpiece == RANDOM_FLAT_NAME:
+        max_size = 0.8 * min(bin.inner_size[:2])
+        return [random_flat_workpiece(rng, max_size=max_size) for _ in range(num_parts)]
     return [workpiece] * num_parts
+
+
+def _random_flat_count(bin: Bin) -> int:
+    """Large flat parts in a full bin: about two layers of parts of the middle size (log scale) of those drawn."""
+    low, high = RANDOM_FLAT_SIZE[0], float(np.clip(0.8 * min(bin.inner_size[:2]), *RANDOM_FLAT_SIZE))
+    typical = math.sqrt(low * high)
+    by_area = 2 * bin.inner_size[0] * bin.inner_size[1] / (typical * typical * 0.68)  # mean width 0.68 x length
+    return int(np.clip(by_area, MIN_FULL_PARTS, MAX_PARTS))
 
 
 def _is_int_in(value, low: int, high: int) -> bool:
@@ -192,7 +204,8 @@ def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path
     """Drop parts into a bin and scan it at increasing fill levels of one drop sequence.
 
     bin, workpiece : built-in names (list_bins(), list_workpieces()), mesh file paths, or models;
-        workpiece "random" draws a different random shape for every part. bin None: "euro_quarter", or with
+        workpiece "random" draws a different random shape for every part, "random_flat" a different large flat
+        part (plate, carton, bent sheet). bin None: "euro_quarter", or with
         randomize a procedural bin (a folder of mesh files: one drawn per scene).
     num_parts : parts in the full bin (0 = empty bin scans); None draws it between 20 % and 100 % of
         full_bin_count().
@@ -236,11 +249,15 @@ def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path
     bin_model = plan.bin
     if isinstance(part_model, Workpiece):
         check_part_fits(bin_model, part_model)
-    full = _flat_count(bin_model, part_model) if plan.is_flat else \
-        full_bin_count(bin_model, part_model if isinstance(part_model, Workpiece) else None)
+    if plan.is_flat:
+        full = _flat_count(bin_model, part_model)
+    elif part_model == RANDOM_FLAT_NAME:
+        full = _random_flat_count(bin_model)
+    else:
+        full = full_bin_count(bin_model, part_model if isinstance(part_model, Workpiece) else None)
     if num_parts is None:
         num_parts = int(rng.integers(max(1, full // 5), full + 1))
-    parts = _scene_parts(part_model, int(num_parts), rng)
+    parts = _scene_parts(part_model, int(num_parts), rng, bin_model)
     fixed_camera = None if randomize else camera_for_bin(bin_model, resolution=int(resolution), height=camera_height)
     counts = fill_counts(int(num_parts), math.ceil(int(scans_per_scene) / int(views_per_fill)), rng)
     counts = [int(count) for count in counts for _ in range(int(views_per_fill))][:int(scans_per_scene)]
@@ -338,7 +355,7 @@ def simulate_empty_scan(*, bin: str | Path | Bin = "euro_quarter", noise: str | 
 def _scan_meta(bin: Bin, workpiece, parts: list[Workpiece], poses: list[np.ndarray], camera: Camera,
                noise: NoiseModel, *, seed: int, index: int, dropped: int, full: int, num_parts: int) -> dict:
     part_records = [{"instance": k + 1, "workpiece": part.name, "T_world_from_part": pose.round(9).tolist(),
-                     **({"shape": part.params} if workpiece == RANDOM_NAME else {})}
+                     **({"shape": part.params} if workpiece in RANDOM_NAMES else {})}
                     for k, (part, pose) in enumerate(zip(parts, poses))]
     workpiece_name = workpiece if isinstance(workpiece, str) else workpiece.name
     workpiece_params = {} if isinstance(workpiece, str) else workpiece.params

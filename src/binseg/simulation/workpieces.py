@@ -279,12 +279,21 @@ _DESCRIPTIONS = {
 }
 RANDOM_NAME = "random"
 RANDOM_KINDS = ("box", "cylinder", "ring", "bent_plate", "blob")
+#: Large flat parts drawn per part: sheet-metal blanks, cartons and bent sheets whose flat tops span much of
+#: the network's view, so a model sees plates lying on the floor and on each other, and box tops, as parts.
+RANDOM_FLAT_NAME = "random_flat"
+RANDOM_FLAT_KINDS = ("plate", "carton", "bent_sheet")
+RANDOM_FLAT_SIZE = (0.08, 0.35)
+RANDOM_NAMES = (RANDOM_NAME, RANDOM_FLAT_NAME)
 
 
 def list_workpieces() -> dict[str, str]:
     """Built-in workpiece names -> one-line description (plus the random-shape generator)."""
     names = dict(_DESCRIPTIONS)
     names[RANDOM_NAME] = "a different random shape per part: " + ", ".join(RANDOM_KINDS)
+    names[RANDOM_FLAT_NAME] = (f"a different large flat part per part ({RANDOM_FLAT_SIZE[0] * 1000:.0f}-"
+                               f"{RANDOM_FLAT_SIZE[1] * 1000:.0f} mm, at most 80 % of the bin's width): "
+                               + ", ".join(RANDOM_FLAT_KINDS))
     return names
 
 
@@ -352,6 +361,52 @@ def random_workpiece(rng: np.random.Generator, kind: str | None = None) -> Workp
     return _finish(f"random:{kind}", mesh, pieces, {"kind": kind, **params})
 
 
+def random_flat_workpiece(rng: np.random.Generator, kind: str | None = None, *,
+                          max_size: float = RANDOM_FLAT_SIZE[1]) -> Workpiece:
+    """A random large flat part: a plate (rounded corners, some with holes), a carton (a flat box), or a bent
+    sheet (one long flange).
+
+    kind : one of RANDOM_FLAT_KINDS, or None to draw one. max_size : the longest side's upper bound, metres
+    (the scene passes 80 % of the bin's width so that parts lie flat); sizes are log-uniform from
+    RANDOM_FLAT_SIZE[0] up to it.
+    """
+    import trimesh
+
+    kind = RANDOM_FLAT_KINDS[int(rng.integers(len(RANDOM_FLAT_KINDS)))] if kind is None else kind
+    if kind not in RANDOM_FLAT_KINDS:
+        raise InputError(f"random flat part kind must be one of {', '.join(RANDOM_FLAT_KINDS)}, got {kind!r}")
+    high = float(np.clip(max_size, RANDOM_FLAT_SIZE[0], RANDOM_FLAT_SIZE[1]))
+    length = float(np.exp(rng.uniform(np.log(RANDOM_FLAT_SIZE[0]), np.log(high))))
+    width = length * float(rng.uniform(0.35, 1.0))
+    pieces = None
+    if kind == "plate":
+        thickness = float(rng.uniform(0.0015, 0.01))
+        corner = float(rng.uniform(0.0, 0.2)) * width
+        outline = _rounded_rectangle(length, width, max(corner, 1e-4))
+        num_holes = int(rng.integers(0, 5))
+        holes = [_circle(rng.uniform(-0.3, 0.3) * length, rng.uniform(-0.3, 0.3) * width,
+                         rng.uniform(0.03, 0.12) * width) for _ in range(num_holes)]
+        mesh = _plate(_with_holes(outline, holes), thickness)  # collides as its hull: the holes are small
+        params = {"size": [length, width, thickness], "holes": num_holes}
+    elif kind == "carton":
+        height = float(rng.uniform(0.015, max(0.02, min(0.09, 0.5 * width))))
+        mesh = trimesh.creation.box(extents=[length, width, height])
+        params = {"extents": [length, width, height]}
+    else:
+        thickness = float(rng.uniform(0.0015, 0.006))
+        flange = width * float(rng.uniform(0.15, 0.5))
+        bend = float(rng.uniform(np.pi / 3, np.pi / 2))
+        base = trimesh.creation.box(extents=[length, width, thickness])
+        leg = trimesh.creation.box(extents=[length, flange, thickness])
+        leg.apply_translation([0, flange / 2, 0])
+        leg.apply_transform(trimesh.transformations.rotation_matrix(bend, [1, 0, 0]))
+        leg.apply_translation([0, width / 2, 0])
+        mesh = trimesh.util.concatenate([base, leg])
+        pieces = [base, leg]
+        params = {"size": [length, width, thickness], "flange": flange, "bend_rad": bend}
+    return _finish(f"random_flat:{kind}", mesh, pieces, {"kind": kind, **params})
+
+
 # --- user CAD ----------------------------------------------------------------------------------------
 
 def _load_mesh(path: Path, what: str):
@@ -404,12 +459,13 @@ def _units_hint(raw_size: float, low: float, high: float) -> str:
 
 
 def resolve_workpiece(spec: str | Path | Workpiece, *, units: str = "mm") -> Workpiece | str:
-    """A Workpiece from a built-in name or a file path; RANDOM_NAME is returned as is (drawn per part)."""
+    """A Workpiece from a built-in name or a file path; a name of RANDOM_NAMES is returned as is (drawn per
+    part)."""
     if isinstance(spec, Workpiece):
         return spec
     text = str(spec)
-    if text == RANDOM_NAME:
-        return RANDOM_NAME
+    if text in RANDOM_NAMES:
+        return text
     if text in _BUILTIN:
         return builtin_workpiece(text)
     if Path(text).suffix or Path(text).exists():
