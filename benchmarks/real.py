@@ -24,9 +24,10 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="torch", choices=("torch", "onnx"))
-    from binseg.segment import add_localize_arguments
+    from binseg.segment import add_decision_arguments, add_localize_arguments
 
     add_localize_arguments(parser)  # default: as the model recommends, as `binseg segment` does
+    add_decision_arguments(parser)
     args = parser.parse_args()
     if not args.data.exists():
         raise SystemExit(f"real scans not found at {args.data}: pass --data DIR (a dataset or a PhoXi folder)")
@@ -35,10 +36,11 @@ def main() -> None:
     from binseg.io.layout import read_dataset_scans
     from binseg.segment import Segmenter
 
-    segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize)
+    segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
+                               decision_margin=args.decision_margin)
     scans = read_dataset_scans(args.data)
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
-          f"localize: {segmenter.localize}\n")
+          f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}\n")
     print("| scan | points | workpiece share | background IoU | workpiece IoU | mean IoU | ms |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     total = np.zeros((2, 2), dtype=np.int64)

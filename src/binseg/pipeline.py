@@ -133,19 +133,24 @@ def floor_heights(grid, floor_plane) -> np.ndarray:
     return (-(a * xs[None, :] + b * ys[:, None] + d) / c).astype(np.float32)
 
 
-def logits_to_frame_mask(logits: np.ndarray) -> np.ndarray:
-    """The decision rule: (..., 2, s, s) logits -> (..., s, s) bool, workpiece where its logit is strictly
-    larger than the background's.
+def logits_to_frame_mask(logits: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """The decision rule: (..., 2, s, s) logits -> (..., s, s) bool, workpiece where its logit is larger than
+    the background's by strictly more than `margin`.
 
-    Strict, so that a tie goes to background: the same answer as argmax (first maximum wins), which training
-    reports its validation IoU with, and the conservative one for a robot (a pixel the network cannot decide
-    on is not picked).
+    margin 0 is argmax (a tie goes to background, as argmax's first maximum does), which training reports its
+    validation IoU with, and the conservative one for a robot (a pixel the network cannot decide on is not
+    picked). A model trained with the loss averaged over classes overrates the rare class: its checkpoint
+    carries the margin measured on validation scans (meta "decision_margin", `binseg calibrate`).
 
     >>> logits_to_frame_mask(np.array([[[0.0, 1.0, 2.0]], [[0.0, 2.0, 1.0]]])).tolist()
     [[False, True, False]]
+    >>> logits_to_frame_mask(np.array([[[0.0, 0.0, 0.0]], [[0.5, 2.0, -1.0]]]), margin=1.0).tolist()
+    [[False, True, False]]
     """
     logits = np.asarray(logits)
-    return logits[..., WORKPIECE, :, :] > logits[..., BACKGROUND, :, :]
+    if margin == 0.0:
+        return logits[..., WORKPIECE, :, :] > logits[..., BACKGROUND, :, :]
+    return logits[..., WORKPIECE, :, :] - logits[..., BACKGROUND, :, :] > margin
 
 
 def frame_mask_to_cells(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
@@ -199,7 +204,8 @@ class Segmentation:
 
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
-                  config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None) -> Segmentation:
+                  config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None,
+                  decision_margin: float = 0.0) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, 1, s, s) float32 standardized frames -> (B, 2, s, s) logits (a torch model through
@@ -210,6 +216,7 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         outside the interior is background: walls, rim and whatever stands around the bin. Its floor_plane is
         the floor of the "floor" height input.
     floor_plane : the bin floor for the "floor" height input when no region is given (see preprocess).
+    decision_margin : how much larger the workpiece logit must be (logits_to_frame_mask).
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
@@ -223,7 +230,7 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     size = config.frame_size
     if logits.shape != (1, 2, size, size):
         raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")
-    frame_mask = logits_to_frame_mask(logits[0])
+    frame_mask = logits_to_frame_mask(logits[0], decision_margin)
     middle = time.perf_counter()
     cell_mask = frame_mask_to_cells(frame_mask, prepared)
     if region is not None:

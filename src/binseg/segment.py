@@ -79,7 +79,7 @@ class Segmenter:
     """
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
-                 cell=None, localize: bool | None = False):
+                 cell=None, localize: bool | None = False, decision_margin: float | None = None):
         self._predict_logits = predict_logits
         self.preprocess_config = preprocess_config
         self.info = info
@@ -88,6 +88,10 @@ class Segmenter:
         # None: as the model recommends (checkpoint meta "localize", set for models trained to be used so).
         self.localize = bool(info.get("localize", info.get("meta", {}).get("localize", False))
                              if localize is None else localize)
+        # None: the margin the model was calibrated with (meta "decision_margin", `binseg calibrate`), else 0.
+        self.decision_margin = _check_margin(
+            info.get("decision_margin", info.get("meta", {}).get("decision_margin", 0.0))
+            if decision_margin is None else decision_margin)
         from binseg.projection import warm_up
 
         warm_up()  # load the compiled projection kernels now (about 0.6 s, once a process), not in the first scan
@@ -96,7 +100,7 @@ class Segmenter:
     def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",
              num_threads: int | None = None, pixel_size_rule: str | None = None,
              roi: tuple[float, float, float, float] | None = None, cell=None,
-             localize: bool | None = None) -> "Segmenter":
+             localize: bool | None = None, decision_margin: float | None = None) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
@@ -111,6 +115,9 @@ class Segmenter:
             a scan in which no bin is found is segmented whole. Ignored when a cell or roi is given.
             None (default): as the model recommends (its checkpoint's meta "localize"; the shipped model
             does, docs/MODEL.md), else off.
+        decision_margin : a pixel is workpiece where its logit exceeds the background's by more than this
+            (pipeline.logits_to_frame_mask). None (default): the model's calibrated margin (`binseg calibrate`),
+            else 0 (argmax).
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -135,15 +142,16 @@ class Segmenter:
             from binseg.network.checkpoint import load_checkpoint
 
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
-                                   pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize)
+                                   pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
+                                   decision_margin=decision_margin)
         return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend, cell=cell,
-                   localize=localize)
+                   localize=localize, decision_margin=decision_margin)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "torch", num_threads: int | None = None,
                     pixel_size_rule: str | None = None,
                     roi: tuple[float, float, float, float] | None = None, cell=None,
-                    localize: bool | None = None) -> "Segmenter":
+                    localize: bool | None = None, decision_margin: float | None = None) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -168,7 +176,7 @@ class Segmenter:
                 with _torch_threads(num_threads):
                     return predict_logits(network, batch)
         return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend,
-                   cell=cell, localize=localize)
+                   cell=cell, localize=localize, decision_margin=decision_margin)
 
     def segment(self, points, *, region=None) -> Segmentation:
         """Segment one cloud.
@@ -198,7 +206,8 @@ class Segmenter:
         if region is None and located is not _NOT_TRIED and located is not None:
             floor_plane = located.floor_plane
         try:
-            result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane)
+            result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
+                                   decision_margin=self.decision_margin)
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
@@ -218,13 +227,14 @@ class Segmenter:
             wide_roi = (float(low[0]), float(high[0]), float(low[1]), float(high[1]))
             try:
                 result = segment_cloud(cloud, self._predict_logits, replace(config, roi=wide_roi),
-                                       floor_plane=located.floor_plane)
+                                       floor_plane=located.floor_plane, decision_margin=self.decision_margin)
                 return replace(result, view=f"the located bin + {WIDE_VIEW_MARGIN:g} m (the whole view does not "
                                             "fit the frame)")
             except FrameFitError:
                 pass
         largest = max(PIXEL_SIZE_CHOICES)
-        result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed"))
+        result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed"),
+                               decision_margin=self.decision_margin)
         return replace(result, view=f"the centre {config.frame_size * largest:g} m of the view (it does not fit the "
                                     "frame and no bin was found)")
 
@@ -270,6 +280,25 @@ def add_localize_arguments(parser) -> None:
     group.add_argument("--no-localize", dest="localize", action="store_false",
                        help="segment the whole view, even with a model that recommends localization (a model "
                             "whose input is the height above the bin floor still locates the floor)")
+
+
+#: Decision margins beyond this many logits would make a model call (almost) nothing, or everything, workpiece.
+MAX_DECISION_MARGIN = 20.0
+
+
+def _check_margin(margin) -> float:
+    if isinstance(margin, bool) or not isinstance(margin, (int, float, np.integer, np.floating)) \
+            or not (np.isfinite(margin) and abs(margin) <= MAX_DECISION_MARGIN):
+        raise InputError(f"decision margin must be a number of logits in -{MAX_DECISION_MARGIN:g}.."
+                         f"{MAX_DECISION_MARGIN:g}, got {margin!r}; calibrate the model again with `binseg calibrate`")
+    return float(margin)
+
+
+def add_decision_arguments(parser) -> None:
+    """--decision-margin (default: the model's calibrated margin), for segment and evaluate."""
+    parser.add_argument("--decision-margin", type=float, default=None, metavar="LOGITS",
+                        help="call a pixel workpiece where its logit exceeds the background's by more than this "
+                             "(default: the margin the model was calibrated with by `binseg calibrate`, else 0)")
 
 
 def _check_options(backend: str, num_threads: int | None) -> None:
@@ -354,7 +383,7 @@ def _run_segment(args) -> int:
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads,
                                pixel_size_rule="auto" if args.pixel_size_auto else None,
                                roi=tuple(args.roi) if args.roi is not None else None,
-                               cell=args.cell, localize=args.localize)
+                               cell=args.cell, localize=args.localize, decision_margin=args.decision_margin)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
@@ -501,6 +530,7 @@ def register(subparsers) -> None:
     parser.add_argument("--cell", type=Path, default=None,
                         help="cell.json from `binseg cell`: the bin interior; points outside it are background")
     add_localize_arguments(parser)
+    add_decision_arguments(parser)
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     add_input_arguments(parser)
     parser.set_defaults(handler=_run_segment)

@@ -1,10 +1,12 @@
-"""`binseg evaluate --model M --data DIR [DIR ...] --out REPORT`: thin handler over evaluation.report."""
+"""`binseg evaluate --model M --data DIR [DIR ...] --out REPORT` (evaluation.report) and `binseg calibrate`
+(evaluation.calibrate): thin handlers."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from binseg.segment import BACKENDS, add_localize_arguments
+from binseg._checks import InputError
+from binseg.segment import BACKENDS, add_decision_arguments, add_localize_arguments
 
 
 def _run_evaluate(args) -> int:
@@ -12,12 +14,34 @@ def _run_evaluate(args) -> int:
     from binseg.segment import Segmenter
 
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
-                               localize=args.localize)
+                               localize=args.localize, decision_margin=args.decision_margin)
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "
           f"{100 * report['point_mean_iou']:.2f} % (points), {report['ms_per_scan']:.1f} ms per scan -> "
           f"{json_path}, {md_path}")
+    return 0
+
+
+def _run_calibrate(args) -> int:
+    from binseg.evaluation.calibrate import calibrate_margin, validation_sources, write_calibrated
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.segment import Segmenter
+    from binseg.training.dataset import list_scan_sources
+
+    if args.model.suffix.lower() == ".onnx":
+        raise InputError(f"model {args.model} is an ONNX file; calibrate the .pt checkpoint, then `binseg export` it")
+    loaded = load_checkpoint(args.model)
+    sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
+    segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
+                                      decision_margin=0.0)
+    calibration = calibrate_margin(segmenter, sources, progress=not args.no_progress)
+    print("| margin | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
+    for margin, miou, workpiece in calibration.table:
+        mark = " **chosen**" if margin == calibration.margin else ""
+        print(f"| {margin:g} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
+    path = write_calibrated(loaded, calibration, args.out)
+    print(f"{calibration.num_scans} scans: decision margin {calibration.margin:g} -> {path}")
     return 0
 
 
@@ -39,5 +63,25 @@ def register(subparsers) -> None:
     parser.add_argument("--cell", type=Path, default=None,
                         help="cell.json from `binseg cell`: points outside its interior are background, as in segment")
     add_localize_arguments(parser)
+    add_decision_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_run_evaluate)
+
+    parser = subparsers.add_parser(
+        "calibrate", help="measure a model's decision margin on its validation scans",
+        description="Run a checkpoint over the validation scans of the run that trained it (found again in --data, "
+                    "the datasets given to `binseg train`, in the same order) and choose the decision margin, the "
+                    "number of logits by which workpiece must beat background, that maximizes the mean IoU of the "
+                    "labelled points. Writes the checkpoint with it to --out; segment, evaluate and the Python "
+                    "API use it by default (see docs/MODEL.md).")
+    parser.add_argument("--model", type=Path, required=True, help="checkpoint written by `binseg train` (best.pt)")
+    parser.add_argument("--data", type=Path, nargs="+", required=True,
+                        help="the datasets the model was trained on (its validation scans are found among them)")
+    parser.add_argument("--all-scans", action="store_true",
+                        help="calibrate on every scan of --data instead (held-out scans the model never trained on)")
+    parser.add_argument("--out", type=Path, required=True, help="calibrated checkpoint to write (may be --model)")
+    parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
+    parser.add_argument("--cell", type=Path, default=None, help="cell.json from `binseg cell`, as in segment")
+    add_localize_arguments(parser)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_run_calibrate)

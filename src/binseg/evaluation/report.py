@@ -88,7 +88,9 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
     pixel, point = summarize_confusion(pixel_total, class_names), summarize_confusion(point_total, class_names)
     report = {
         "model": segmenter.info.get("path"), "arch": segmenter.info.get("arch"),
-        "hyper": segmenter.info.get("hyper"), "backend": segmenter.backend, "preprocess": config.to_json(), "data": [str(d) for d in data], "num_scans": len(sources),
+        "hyper": segmenter.info.get("hyper"), "backend": segmenter.backend, "preprocess": config.to_json(),
+        "localize": segmenter.localize, "decision_margin": segmenter.decision_margin,
+        "data": [str(d) for d in data], "num_scans": len(sources),
         **{key: pixel[key] for key in ("pixel_accuracy", "mean_pixel_accuracy", "class_accuracy", "iou", "mean_iou",
                                        "confusion")},
         "point_accuracy": point["pixel_accuracy"], "point_iou": point["iou"], "point_mean_iou": point["mean_iou"],

@@ -1,0 +1,141 @@
+"""The decision margin of a model, measured on validation scans: how much larger the workpiece logit must be
+than the background's for a pixel to be called workpiece (binseg.pipeline.logits_to_frame_mask).
+
+Why: the loss averaged over classes (the paper's) weighs every workpiece pixel as much as all background
+pixels together weigh per pixel of their own, so in wide views, where workpiece is a few per cent of the
+pixels, the network's even odds lie far on the workpiece side and argmax paints a halo of workpiece around
+the parts. The margin that maximizes the mean IoU of the labelled points on held-out scans undoes that
+shift; it is chosen on the training run's own validation scans, never on a test set.
+
+calibrate_margin(segmenter, sources) -> Calibration; write_calibrated(loaded, calibration, out) -> the
+checkpoint with meta "decision_margin" (Segmenter uses it by default)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from binseg._checks import InputError
+from binseg.evaluation.metrics import confusion_matrix, iou_per_class, mean_iou, point_truth
+from binseg.types import WORKPIECE
+
+#: Margins tried, in logits (a margin m calls a pixel workpiece where its softmax probability > 1 / (1 + e^-m)).
+MARGINS = tuple(float(m) for m in np.round(np.arange(-1.0, 4.01, 0.25), 2))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """margin : the margin with the highest point mean IoU (the smallest of equals); table : (margin, point
+    mean IoU, workpiece IoU) for every margin tried; num_scans, scan_keys : what it was measured on."""
+
+    margin: float
+    table: tuple[tuple[float, float, float], ...]
+    num_scans: int
+    scan_keys: tuple[str, ...]
+
+    def to_json(self) -> dict:
+        return {"margin": self.margin, "num_scans": self.num_scans, "objective": "point mean IoU",
+                "table": [{"margin": m, "point_mean_iou": round(miou, 5), "workpiece_iou": round(wp, 5)}
+                          for m, miou, wp in self.table]}
+
+
+def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
+    """(eligible (N,) bool, difference (N,) float32) for one cloud run through segmenter as `segment` runs it:
+    difference = workpiece minus background logit of each point's pixel, eligible = points that a large
+    enough difference would make workpiece (in the frame, inside the region when there is one). The labels
+    at margin m are then exactly eligible & (difference > m) (tests check this against Segmenter)."""
+    from binseg.pipeline import _keep_inside, frame_mask_to_cells
+    from binseg.projection import mask_to_labels
+
+    captured = []
+    original = segmenter._predict_logits
+
+    def capturing(batch):
+        logits = np.asarray(original(batch))
+        captured.append(logits)
+        return logits
+
+    segmenter._predict_logits = capturing
+    try:
+        result = segmenter.segment(cloud)
+    finally:
+        segmenter._predict_logits = original
+    prepared = result.prepared
+    logits = captured[-1][0]  # the frame that result.prepared holds (a wide view runs the network last)
+    difference = (logits[WORKPIECE] - logits[1 - WORKPIECE]).astype(np.float32)
+    size = prepared.framing.frame_size
+    cells = frame_mask_to_cells(np.ones((size, size), bool), prepared)
+    if result.region is not None:
+        cells = _keep_inside(result.region, cells, prepared)
+    eligible = mask_to_labels(cells, prepared.depth_map) == WORKPIECE
+    if result.region is not None:
+        candidates = np.flatnonzero(eligible)
+        eligible[candidates[~result.region.interior_mask(cloud.points[candidates])]] = False
+    cell_difference = prepared.framing.from_frame(difference, fill_value=-np.inf).ravel()
+    point_cell = prepared.depth_map.point_cell
+    point_difference = np.full(len(point_cell), -np.inf, np.float32)
+    projected = point_cell >= 0
+    point_difference[projected] = cell_difference[point_cell[projected]]
+    return eligible, point_difference
+
+
+def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = False) -> Calibration:
+    """The margin (of `margins`) that maximizes the mean IoU of the labelled points over all `sources`
+    (ScanSource list, binseg.training.dataset), pooled as benchmarks and evaluate pool them."""
+    from tqdm import tqdm
+
+    if not sources:
+        raise InputError("calibration needs at least one labelled scan, got none")
+    margins = np.asarray(sorted(set(float(m) for m in margins)), np.float64)
+    totals = np.zeros((len(margins), 2, 2), np.int64)
+    for source in tqdm(sources, desc="calibrating", unit="scan", disable=not progress):
+        scan = source.read()
+        if scan.labels is None:
+            raise InputError(f"scan {source.key} has no labels; calibration needs ground truth for every scan")
+        cloud = scan.to_cloud()
+        eligible, difference = point_margins(segmenter, cloud)
+        truth = point_truth(cloud)
+        for k, margin in enumerate(margins):
+            totals[k] += confusion_matrix((eligible & (difference > margin)).astype(np.uint8), truth)
+    table = []
+    for margin, total in zip(margins, totals):
+        table.append((float(margin), mean_iou(total), float(iou_per_class(total)[WORKPIECE])))
+    if not np.isfinite([row[1] for row in table]).any():
+        raise InputError(f"the {len(sources)} calibration scans hold no labelled point; give labelled scans")
+    best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), -row[0]))  # best IoU, then smallest margin
+    return Calibration(margin=best[0], table=tuple(table), num_scans=len(sources),
+                       scan_keys=tuple(s.key for s in sources))
+
+
+def validation_sources(loaded, data: list[Path]):
+    """The validation scans of the run that trained `loaded` (its meta "training": the split's seed and
+    fraction, and the keys it chose), found again among `data`, the datasets the run was trained on."""
+    from binseg.training.dataset import list_scan_sources, split_sources
+
+    training = loaded.meta.get("training") or {}
+    config, keys = training.get("config") or {}, training.get("val_scans")
+    if not keys or "seed" not in config:
+        raise InputError(f"model {loaded.path} records no validation split (it was not written by `binseg train`); "
+                         "pass --all-scans to calibrate on every scan of --data (scans it was not trained on)")
+    sources = list_scan_sources(data)
+    if config.get("split_file"):
+        wanted = set(keys)
+        val = [s for s in sources if s.key in wanted]
+    else:
+        _, val = split_sources(sources, val_fraction=float(config.get("val_fraction", 0.1)), seed=int(config["seed"]))
+    if [s.key for s in val] != list(keys):
+        raise InputError(f"--data does not hold the validation scans model {loaded.path} was trained with "
+                         f"({len(keys)} scans, e.g. {keys[0]}); give the same datasets, in the same order, as to "
+                         "`binseg train`, or pass --all-scans with held-out scans")
+    return val
+
+
+def write_calibrated(loaded, calibration: Calibration, out: Path) -> Path:
+    """The checkpoint of `loaded` with meta "decision_margin" and the calibration record, written atomically."""
+    from binseg.network.checkpoint import save_checkpoint
+
+    meta = dict(loaded.meta, decision_margin=calibration.margin, calibration=calibration.to_json())
+    return save_checkpoint(Path(out), loaded.model, arch=loaded.arch, hyper=loaded.hyper,
+                           preprocess=loaded.preprocess, meta=meta)
