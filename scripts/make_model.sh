@@ -134,8 +134,11 @@ if [[ $STEP == floor || $STEP == all ]]; then
     "${FLOOR_ARGS[@]}" --lr 1e-3 --max-minutes "${MINUTES6:-25}" --seed 2
   "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* --out "$DATA/floor/run2" \
     --init-from "$DATA/floor/run/best.pt" "${FLOOR_ARGS[@]}" --lr 5e-4 --max-minutes "${MINUTES7:-70}" --seed 3
-  # --init-from carries stage 4's recommendation to localize the bin into the new model.
-  cp "$DATA/floor/run2/best.pt" src/binseg/models/default.pt
+  # --init-from carries stage 4's recommendation to localize the bin into the new model. The decision margin is
+  # measured on pass 2's own validation scans (found again in the same datasets, docs/MODEL.md).
+  "$BINSEG" calibrate --model "$DATA/floor/run2/best.pt" --data "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* \
+    --out "$DATA/stage5_cal.pt" --no-progress
+  cp "$DATA/stage5_cal.pt" src/binseg/models/default.pt
 fi
 
 # Stage 6: stage 5 trained on more, with randomized scenes of large flat parts (plates, cartons, bent sheets up
@@ -164,7 +167,8 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen u/test u2/test; do
+  for set in test unseen u/test u2/test u3/test; do
+    [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
   if [ -d ../shared/real/phoxi ]; then
