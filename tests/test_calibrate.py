@@ -116,6 +116,17 @@ def test_calibration_picks_the_smallest_margin_between_the_boxes(rule_model, tmp
     assert loaded.meta["decision_margin"] == expected and loaded.meta["calibration"]["num_scans"] == 1
     assert Segmenter.load(out).decision_margin == expected
     assert np.array_equal(Segmenter.load(out)(cloud.points), cloud.labels)
+    npy = tmp_path / "scan.npy"
+    np.save(npy, cloud.points)
+    assert main(["segment", str(npy), "--model", str(out), "--out", str(tmp_path / "seg")]) == 0
+    report = json.loads((tmp_path / "seg" / "report.json").read_text())
+    assert report["model"]["decision_margin"] == expected
+    assert report["counts"]["workpiece_points"] == int((cloud.labels == WORKPIECE).sum())
+    assert main(["segment", str(npy), "--model", str(out), "--out", str(tmp_path / "seg0"),
+                 "--decision-margin", "0"]) == 0  # argmax: the low box too
+    report = json.loads((tmp_path / "seg0" / "report.json").read_text())
+    assert report["model"]["decision_margin"] == 0.0
+    assert report["counts"]["workpiece_points"] > int((cloud.labels == WORKPIECE).sum())
 
 
 def test_bad_margins_are_refused(rule_model, capsys):
