@@ -147,6 +147,28 @@ def interior_mask(points: np.ndarray, polygon_xy: np.ndarray, floor_plane: np.nd
     return mask.reshape(shape)
 
 
+# --- compiled kernels -----------------------------------------------------------------------------------
+
+def _kernels():
+    """binseg.localization._compiled where numba runs (as for the projection: binseg.projection._kernels.get,
+    which also honours BINSEG_NUMBA=0), else None: then the numpy code beside each call runs, with the same
+    results."""
+    from binseg.projection import _kernels as projection_kernels
+
+    if projection_kernels.get() is None:
+        return None
+    from binseg.localization import _compiled
+
+    return _compiled
+
+
+def _flat_view(points: np.ndarray) -> np.ndarray | None:
+    """The (3 N,) view of (N, 3) float32 / float64 points that the kernels read, or None (other dtypes)."""
+    if points.dtype not in (np.float32, np.float64):
+        return None
+    return np.ascontiguousarray(points).reshape(-1)
+
+
 # --- height images -------------------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +186,10 @@ class _HeightImage:
 def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
     step = max(1, len(flat) // max_points)
+    kernels, view = _kernels(), _flat_view(flat)
+    if kernels is not None and view is not None:
+        out = np.empty((-(-len(flat) // step), 3), np.float64)
+        return out[:kernels.subsample(view, step, out)]
     sample = flat[::step]
     return sample[finite_rows(sample)].astype(np.float64)
 
@@ -188,19 +214,31 @@ def _pixel_for(xy: np.ndarray, low_xy, high_xy, points_per_cell: float) -> float
     area = max(float(np.prod(np.asarray(high_xy) - np.asarray(low_xy))), 1e-9)
     probe = np.sqrt(4.0 * area / max(len(xy), 1))
     grid = _grid_over(low_xy, high_xy, probe)
-    cell = grid.cells_of(xy)
-    occupied = np.count_nonzero(np.bincount(cell[cell >= 0], minlength=grid.num_cells)) * probe ** 2
+    kernels = _kernels()
+    if kernels is not None and xy.dtype == np.float64:
+        num_occupied = kernels.occupied_cells(xy, *grid.origin_xy, grid.pixel_size, *grid.shape)
+    else:
+        cell = grid.cells_of(xy)
+        num_occupied = np.count_nonzero(np.bincount(cell[cell >= 0], minlength=grid.num_cells))
+    occupied = num_occupied * probe ** 2
     return float(np.sqrt(points_per_cell * occupied / max(len(xy), 1)))
 
 
 def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
-    cell = grid.cells_of(points)
-    inside = cell >= 0
-    index, z = cell[inside], points[inside, 2]
-    count = np.bincount(index, minlength=grid.num_cells)
-    total = np.bincount(index, weights=z, minlength=grid.num_cells)
+    """points : (M, 3) float64, finite."""
+    kernels = _kernels()
     top = np.full(grid.num_cells, -np.inf)
-    np.maximum.at(top, index, z)
+    if kernels is not None:
+        cell = np.empty(len(points), np.int64)
+        count, total = np.zeros(grid.num_cells, np.int64), np.zeros(grid.num_cells)
+        kernels.bin_points(points, *grid.origin_xy, grid.pixel_size, *grid.shape, cell, count, total, top)
+    else:
+        cell = grid.cells_of(points)
+        inside = cell >= 0
+        index, z = cell[inside], points[inside, 2]
+        count = np.bincount(index, minlength=grid.num_cells)
+        total = np.bincount(index, weights=z, minlength=grid.num_cells)
+        np.maximum.at(top, index, z)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(grid.shape)
     top = np.where(count > 0, top, np.nan).reshape(grid.shape)
@@ -408,6 +446,10 @@ def _spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
         marker[edge] = height[edge]
     marker[~np.isfinite(height)] = -np.inf
+    kernels = _kernels()
+    if kernels is not None:
+        kernels.spill_heights(height, marker)
+        return marker
     # Reconstruction by erosion: each pass lowers the water one cell further in from the ways out.
     for _ in range(4 * sum(height.shape)):
         before = marker
@@ -654,7 +696,12 @@ class _Outline:
 
 def _near_points(points: np.ndarray, low, high, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
-    flat = flat[:: max(1, len(flat) // (4 * max_points))]
+    stride = max(1, len(flat) // (4 * max_points))
+    kernels, view = _kernels(), _flat_view(flat)
+    if kernels is not None and view is not None:
+        return kernels.near_points(view, stride, float(low[0]), float(low[1]), float(high[0]), float(high[1]),
+                                   max_points)
+    flat = flat[::stride]
     x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
     with np.errstate(invalid="ignore"):
         near = (x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1]) & np.isfinite(z)
