@@ -1,4 +1,4 @@
-"""The numba kernels behind bin detection (binseg.localization.bin). Imported only through bin._kernels(),
+"""The numba kernels behind bin detection (binseg.localization.bin). Imported only through plane.compiled_kernels(),
 so that numba is imported on first use and not with binseg; module-level functions, so that numba caches
 them on disk (as binseg.projection._compiled).
 
@@ -24,6 +24,32 @@ def subsample(flat, step, out):
             out[count, 0], out[count, 1], out[count, 2] = np.float64(x), np.float64(y), np.float64(z)
             count += 1
     return count
+
+
+@_jit
+def _in_box(x, y, x_low, y_low, x_high, y_high):
+    return x >= x_low and x <= x_high and y >= y_low and y <= y_high
+
+
+@_jit
+def count_inside(xy, x_low, y_low, x_high, y_high):
+    """How many of the (N, >=2) points lie inside the box, bounds included (extent._histogram)."""
+    count = 0
+    for i in range(xy.shape[0]):
+        count += _in_box(xy[i, 0], xy[i, 1], x_low, y_low, x_high, y_high)
+    return count
+
+
+@_jit
+def histogram_inside(xy, x_low, y_low, x_high, y_high, x_size, y_size, num_cells, counts):
+    """extent._histogram's bincount of the points inside the box: cell (x - low) / size truncated (as
+    astype(int64)) and clipped to the histogram, flat index x cell * num_cells + y cell."""
+    for i in range(xy.shape[0]):
+        x, y = xy[i, 0], xy[i, 1]
+        if _in_box(x, y, x_low, y_low, x_high, y_high):
+            col = min(max(np.int64((x - x_low) / x_size), 0), num_cells - 1)
+            row = min(max(np.int64((y - y_low) / y_size), 0), num_cells - 1)
+            counts[col * num_cells + row] += 1
 
 
 @_jit
@@ -66,31 +92,24 @@ def bin_points(points, origin_x, origin_y, pixel_size, rows, cols, point_cell, c
 
 
 @_jit
-def _is_near(flat, i, x_low, y_low, x_high, y_high):
-    x, y, z = np.float64(flat[3 * i]), np.float64(flat[3 * i + 1]), flat[3 * i + 2]
-    return x >= x_low and x <= x_high and y >= y_low and y <= y_high and np.isfinite(z)
-
-
-@_jit
 def near_points(flat, stride, x_low, y_low, x_high, y_high, max_points):
     """bin._near_points: of every stride-th row of flat (the (3 N,) view of (N, 3) points), those inside the
     box (compared in float64) with a finite z; of them every k-th, k = max(1, their count // max_points),
-    as (M, 3) float64."""
+    as (M, 3) float64. One pass over the points; the second over the indices of those inside."""
     num = (flat.shape[0] // 3 + stride - 1) // stride
+    index = np.empty(num, np.int64)
     hits = 0
     for j in range(num):
-        hits += _is_near(flat, j * stride, x_low, y_low, x_high, y_high)
+        i = 3 * j * stride
+        x, y = np.float64(flat[i]), np.float64(flat[i + 1])
+        near = (x >= x_low) & (x <= x_high) & (y >= y_low) & (y <= y_high) & np.isfinite(flat[i + 2])
+        index[hits] = i  # branch-free: written always, kept when near
+        hits += near
     every = max(1, hits // max_points)
     out = np.empty(((hits + every - 1) // every, 3), np.float64)
-    seen = 0
-    taken = 0
-    for j in range(num):
-        i = j * stride
-        if _is_near(flat, i, x_low, y_low, x_high, y_high):
-            if seen % every == 0:
-                out[taken, 0], out[taken, 1], out[taken, 2] = flat[3 * i], flat[3 * i + 1], flat[3 * i + 2]
-                taken += 1
-            seen += 1
+    for k in range(out.shape[0]):
+        i = index[k * every]
+        out[k, 0], out[k, 1], out[k, 2] = flat[i], flat[i + 1], flat[i + 2]
     return out
 
 
@@ -162,3 +181,12 @@ def spill_heights(height, marker):
                     queue[tail] = neighbour
                     tail = (tail + 1) % size
                     length += 1
+
+
+@_jit
+def inlier_counts(heights, offsets, threshold, counts):
+    """plane._inlier_counts into counts (H,): per column h of the (P, H) float64 heights, how many rows have
+    abs(heights[p, h] + offsets[h]) < threshold (the same float64 sum, so the same counts)."""
+    for p in range(heights.shape[0]):
+        for h in range(heights.shape[1]):
+            counts[h] += abs(heights[p, h] + offsets[h]) < threshold

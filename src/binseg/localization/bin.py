@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from binseg._checks import InputError
 from binseg.localization.extent import robust_extent
-from binseg.localization.plane import (angle_between_deg, fit_plane, plane_height, plane_tilt_deg, plane_z,
+from binseg.localization.plane import (angle_between_deg, compiled_kernels, fit_plane, plane_height, plane_tilt_deg, plane_z,
                                        upward_planes)
 from binseg.types import Grid, finite_rows
 
@@ -147,20 +147,7 @@ def interior_mask(points: np.ndarray, polygon_xy: np.ndarray, floor_plane: np.nd
     return mask.reshape(shape)
 
 
-# --- compiled kernels -----------------------------------------------------------------------------------
-
-def _kernels():
-    """binseg.localization._compiled where numba runs (as for the projection: binseg.projection._kernels.get,
-    which also honours BINSEG_NUMBA=0), else None: then the numpy code beside each call runs, with the same
-    results."""
-    from binseg.projection import _kernels as projection_kernels
-
-    if projection_kernels.get() is None:
-        return None
-    from binseg.localization import _compiled
-
-    return _compiled
-
+# --- compiled kernels (binseg.localization._compiled) ---------------------------------------------------
 
 def _flat_view(points: np.ndarray) -> np.ndarray | None:
     """The (3 N,) view of (N, 3) float32 / float64 points that the kernels read, or None (other dtypes)."""
@@ -186,7 +173,7 @@ class _HeightImage:
 def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
     step = max(1, len(flat) // max_points)
-    kernels, view = _kernels(), _flat_view(flat)
+    kernels, view = compiled_kernels(), _flat_view(flat)
     if kernels is not None and view is not None:
         out = np.empty((-(-len(flat) // step), 3), np.float64)
         return out[:kernels.subsample(view, step, out)]
@@ -214,7 +201,7 @@ def _pixel_for(xy: np.ndarray, low_xy, high_xy, points_per_cell: float) -> float
     area = max(float(np.prod(np.asarray(high_xy) - np.asarray(low_xy))), 1e-9)
     probe = np.sqrt(4.0 * area / max(len(xy), 1))
     grid = _grid_over(low_xy, high_xy, probe)
-    kernels = _kernels()
+    kernels = compiled_kernels()
     if kernels is not None and xy.dtype == np.float64:
         num_occupied = kernels.occupied_cells(xy, *grid.origin_xy, grid.pixel_size, *grid.shape)
     else:
@@ -226,7 +213,7 @@ def _pixel_for(xy: np.ndarray, low_xy, high_xy, points_per_cell: float) -> float
 
 def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
     """points : (M, 3) float64, finite."""
-    kernels = _kernels()
+    kernels = compiled_kernels()
     top = np.full(grid.num_cells, -np.inf)
     if kernels is not None:
         cell = np.empty(len(points), np.int64)
@@ -399,7 +386,8 @@ def _view_centre(points: np.ndarray, sample: np.ndarray) -> np.ndarray:
             window = window[finite_rows(window)]
             if len(window):
                 return np.median(window[:, :2], axis=0)
-    return np.median(sample[:, :2], axis=0)
+    # Per column: np.median along axis 0 of the (N, 3) array partitions strided copies, twice as slow.
+    return np.array([np.median(sample[:, 0]), np.median(sample[:, 1])])
 
 
 def _hull_mask(mask: np.ndarray) -> np.ndarray:
@@ -446,7 +434,7 @@ def _spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
         marker[edge] = height[edge]
     marker[~np.isfinite(height)] = -np.inf
-    kernels = _kernels()
+    kernels = compiled_kernels()
     if kernels is not None:
         kernels.spill_heights(height, marker)
         return marker
@@ -605,18 +593,21 @@ def _choose(candidates: list[_Candidate], grid: Grid) -> _Candidate:
     return min(candidates, key=key)
 
 
-def _refit_floor(image: _HeightImage, plane: np.ndarray, region: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
-    cell = image.point_cell
-    inside = cell >= 0
-    in_region = np.zeros(len(cell), dtype=bool)
-    in_region[inside] = region.ravel()[cell[inside]]
-    near = in_region
+def _region_points(image: _HeightImage, region: np.ndarray) -> np.ndarray:
+    """(K, 3) the binned points in the region's cells, in their order (one gather: the cell -1 of a point
+    off the grid picks the False appended after the cells)."""
+    return image.points[np.append(region.ravel(), False)[image.point_cell]]
+
+
+def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
+    """The plane refit on the points (the region's) near it, twice, and their rms distance from it."""
+    near = np.zeros(len(points), dtype=bool)
     for band in (2 * tolerance, tolerance):
-        near = in_region & (np.abs(plane_height(plane, image.points)) < band)
+        near = np.abs(plane_height(plane, points)) < band
         if near.sum() < 3:
             break
-        plane = fit_plane(image.points[near])
-    residual = plane_height(plane, image.points[near]) if near.sum() else np.zeros(1)
+        plane = fit_plane(points[near])
+    residual = plane_height(plane, points[near]) if near.sum() else np.zeros(1)
     return plane, float(np.sqrt(np.mean(residual ** 2)))
 
 
@@ -625,7 +616,7 @@ def _refit_floor(image: _HeightImage, plane: np.ndarray, region: np.ndarray, tol
 MIN_RIM_CELLS, MIN_RIM_COVERAGE = 50, 0.5
 
 
-def _level_with_rim(image: _HeightImage, plane: np.ndarray, region: np.ndarray, rim_points: np.ndarray, *,
+def _level_with_rim(region_points: np.ndarray, plane: np.ndarray, rim_points: np.ndarray, *,
                     tolerance: float) -> np.ndarray:
     """The floor parallel to the rim: a bin's floor and rim are parallel, and the rim, seen all round,
     sets the tilt better than a floor that parts mostly cover. The rim plane is fit to the cells found at
@@ -641,10 +632,7 @@ def _level_with_rim(image: _HeightImage, plane: np.ndarray, region: np.ndarray, 
         rim = fit_plane(rim_points[near])
     if angle_between_deg(rim, plane) > MAX_FLOOR_TILT_DEG:
         return plane
-    cell = image.point_cell
-    in_region = np.zeros(len(cell), dtype=bool)
-    in_region[cell >= 0] = region.ravel()[cell[cell >= 0]]
-    floor = image.points[in_region & (np.abs(plane_height(plane, image.points)) < tolerance)]
+    floor = region_points[np.abs(plane_height(plane, region_points)) < tolerance]
     if len(floor) < 3:
         return plane
     offset = -float(np.median(floor @ rim[:3]))
@@ -697,7 +685,7 @@ class _Outline:
 def _near_points(points: np.ndarray, low, high, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
     stride = max(1, len(flat) // (4 * max_points))
-    kernels, view = _kernels(), _flat_view(flat)
+    kernels, view = compiled_kernels(), _flat_view(flat)
     if kernels is not None and view is not None:
         return kernels.near_points(view, stride, float(low[0]), float(low[1]), float(high[0]), float(high[1]),
                                    max_points)
@@ -1171,11 +1159,12 @@ def _bin_detection(points: np.ndarray, image: _HeightImage, best: _Candidate, is
                    tolerance: float, level: float, noise: float, rim_margin: float, roi_margin: float,
                    min_cells: int, seed: int) -> BinDetection:
     grid = image.grid
-    plane, floor_rms = _refit_floor(image, best.plane, best.region, tolerance)
+    region_points = _region_points(image, best.region)
+    plane, floor_rms = _refit_floor(region_points, best.plane, tolerance)
     outline = _outline(points, grid, best.region, plane, level=level, noise=noise, rim_margin=rim_margin,
                        touches_edge=best.touches_edge, sample_points=image.points)
     if outline is not None and outline.rim_coverage >= MIN_RIM_COVERAGE:
-        plane = _level_with_rim(image, plane, best.region, outline.rim_points, tolerance=tolerance)
+        plane = _level_with_rim(region_points, plane, outline.rim_points, tolerance=tolerance)
     above_top = _above(image, plane, image.top)
     if outline is not None:
         inner, rim_height, coverage = outline.polygon, outline.rim_height, outline.rim_coverage
@@ -1230,7 +1219,7 @@ def _flat_detection(image: _HeightImage, planes, is_flat: np.ndarray, centre: np
         if best is None or key < best[0]:
             best = (key, plane, patch, int(sizes[label]))
     _, plane, patch, size = best
-    plane, floor_rms = _refit_floor(image, plane, patch & np.isfinite(image.top), tolerance)
+    plane, floor_rms = _refit_floor(_region_points(image, patch & np.isfinite(image.top)), plane, tolerance)
     outline = _mask_outline(patch, grid)
     surface_z = float(plane_z(plane, outline.mean(axis=0, keepdims=True))[0])
     diagnostics = {"wall_height": 0.0, "floor_rms": round(floor_rms, 5), "floor_tilt_deg": round(plane_tilt_deg(plane), 3),

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from binseg._checks import InputError
+from binseg.localization.plane import compiled_kernels
 from binseg.types import finite_rows
 
 #: Most cells per side of the occupancy histogram; fewer for small clouds, so that a cell of the scene
@@ -16,13 +17,33 @@ POINTS_PER_CELL = 12
 _CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
 
 
-def _dense_bounds(xy: np.ndarray, low: np.ndarray, high: np.ndarray, min_fraction: float) -> tuple[np.ndarray, np.ndarray]:
-    num_cells = int(np.clip(np.sqrt(len(xy) / POINTS_PER_CELL), 8, MAX_HISTOGRAM_CELLS))
+def _histogram(xy: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """(num_cells, num_cells) float64 counts of the (N, 2) float64 points inside [low, high] (axis 0 = x,
+    as np.histogram2d's), num_cells for about POINTS_PER_CELL points a cell of the scene."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # one pass to count the points inside, one to bin them; no copies
+        num_inside = kernels.count_inside(xy, low[0], low[1], high[0], high[1])
+    else:
+        inside = (xy[:, 0] >= low[0]) & (xy[:, 0] <= high[0]) & (xy[:, 1] >= low[1]) & (xy[:, 1] <= high[1])
+        xy = xy[inside]
+        num_inside = len(xy)
+    num_cells = int(np.clip(np.sqrt(num_inside / POINTS_PER_CELL), 8, MAX_HISTOGRAM_CELLS))
     size = np.maximum((high - low) / num_cells, 1e-6)
-    # bincount on cell indices: 5x faster than np.histogram2d; axis 0 = x as histogram2d's.
-    index = np.clip(((xy - low) / size).astype(np.int64), 0, num_cells - 1)
-    counts = np.bincount(index[:, 0] * num_cells + index[:, 1], minlength=num_cells * num_cells)
-    counts = counts.reshape(num_cells, num_cells).astype(np.float64)
+    if kernels is not None:
+        counts = np.zeros(num_cells * num_cells, np.int64)
+        kernels.histogram_inside(xy, low[0], low[1], high[0], high[1], size[0], size[1], num_cells, counts)
+    else:
+        # bincount on cell indices: 5x faster than np.histogram2d.
+        index = np.clip(((xy - low) / size).astype(np.int64), 0, num_cells - 1)
+        counts = np.bincount(index[:, 0] * num_cells + index[:, 1], minlength=num_cells * num_cells)
+    return counts.reshape(num_cells, num_cells).astype(np.float64)
+
+
+def _dense_bounds(xy: np.ndarray, low: np.ndarray, high: np.ndarray, min_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of the densest region of the (N, 2) points inside [low, high]."""
+    counts = _histogram(xy, low, high)
+    num_cells = len(counts)
+    size = np.maximum((high - low) / num_cells, 1e-6)
     occupied = counts[counts > 0]
     # A stray point sits alone in its cell; the scene fills its cells with many points each.
     dense = counts >= max(2.0, min_fraction * float(np.median(occupied)))
@@ -61,19 +82,23 @@ def robust_extent(points: np.ndarray, *, min_fraction: float = 0.05, max_points:
         raise InputError(f"points must be a numeric (N, 3) array, got shape {points.shape} and dtype {points.dtype}")
     points = points.reshape(-1, 3)
     step = max(1, len(points) // max_points)
-    xy = points[::step][finite_rows(points[::step])][:, :2].astype(np.float64)
+    kernels = compiled_kernels()
+    if kernels is not None and points.dtype in (np.float32, np.float64):
+        rows = np.empty((-(-len(points) // step), 3), np.float64)
+        xy = rows[:kernels.subsample(np.ascontiguousarray(points).reshape(-1), step, rows), :2]
+    else:
+        xy = points[::step][finite_rows(points[::step])][:, :2].astype(np.float64)
     if len(xy) < 3:
         raise InputError(f"points must hold at least 3 finite points to find an extent, got {len(xy)}")
     # Order statistics by partition (a full sort per percentile costs more than the rest together).
     k_low, k_high = int(0.01 * (len(xy) - 1)), int(0.99 * (len(xy) - 1))
-    low = np.array([np.partition(xy[:, a], (k_low, k_high))[k_low] for a in (0, 1)])
-    high = np.array([np.partition(xy[:, a], (k_low, k_high))[k_high] for a in (0, 1)])
+    ordered = [np.partition(xy[:, a], (k_low, k_high)) for a in (0, 1)]
+    low = np.array([ordered[0][k_low], ordered[1][k_low]])
+    high = np.array([ordered[0][k_high], ordered[1][k_high]])
     span = np.maximum(high - low, 1e-3)
     low, high = low - 0.5 * span, high + 0.5 * span
-    inside = np.all((xy >= low) & (xy <= high), axis=1)
-    low, high = _dense_bounds(xy[inside], low, high, min_fraction)
+    low, high = _dense_bounds(xy, low, high, min_fraction)
     pad = 0.02 * (high - low) + 1e-6
     low, high = low - pad, high + pad
-    inside = np.all((xy >= low) & (xy <= high), axis=1)
-    low, high = _dense_bounds(xy[inside], low, high, min_fraction)
+    low, high = _dense_bounds(xy, low, high, min_fraction)
     return float(low[0]), float(high[0]), float(low[1]), float(high[1])

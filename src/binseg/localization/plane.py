@@ -9,6 +9,19 @@ from __future__ import annotations
 import numpy as np
 
 
+def compiled_kernels():
+    """binseg.localization._compiled (the detection's numba kernels) where numba runs, else None; then the
+    numpy code beside each call runs, with the same results. As for the projection
+    (binseg.projection._kernels.get, which also honours BINSEG_NUMBA=0), numba is imported on first use."""
+    from binseg.projection import _kernels as projection_kernels
+
+    if projection_kernels.get() is None:
+        return None
+    from binseg.localization import _compiled
+
+    return _compiled
+
+
 def plane_height(plane: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N,) float64 signed distance of (N, 3) points above the plane, metres (NaN rows give NaN).
 
@@ -59,6 +72,17 @@ def angle_between_deg(plane_a: np.ndarray, plane_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))
 
 
+def _inlier_counts(heights: np.ndarray, offsets: np.ndarray, threshold: float) -> np.ndarray:
+    """(H,) how many rows of the (P, H) heights (probe @ normals.T) lie within threshold of each plane
+    once its offset is added: one compiled pass instead of four over the (P, H) matrix."""
+    kernels = compiled_kernels()
+    if kernels is None:
+        return (np.abs(heights + offsets) < threshold).sum(axis=0)
+    counts = np.zeros(heights.shape[1], np.int64)
+    kernels.inlier_counts(heights, offsets, threshold, counts)
+    return counts
+
+
 def upward_planes(points: np.ndarray, *, threshold: float, max_planes: int = 4, max_tilt_deg: float = 12.0,
                   min_inliers: int = 30, iterations: int = 200, seed: int = 0,
                   max_points: int = 4000) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -95,7 +119,7 @@ def upward_planes(points: np.ndarray, *, threshold: float, max_planes: int = 4, 
             break
         normals = normals[upward] * np.sign(normals[upward, 2:3])
         offsets = -np.einsum("ij,ij->i", normals, triples[upward, 0])
-        counts = (np.abs(probe @ normals.T + offsets) < threshold).sum(axis=0)
+        counts = _inlier_counts(probe @ normals.T, offsets, threshold)
         best = int(np.argmax(counts))
         plane = np.append(normals[best], offsets[best])
         inlier = is_free & (np.abs(plane_height(plane, points)) < threshold)
