@@ -77,9 +77,16 @@ def occupied_cells(points, origin_x, origin_y, pixel_size, rows, cols):
 
 
 @_jit
-def bin_points(points, origin_x, origin_y, pixel_size, rows, cols, point_cell, count, total, top):
-    """bin._height_image's binning of the (N, 3) float64 points, into point_cell (N,) (Grid.cells_of),
-    count, total (z summed in point order, as np.bincount) and top (np.maximum.at; start it at -inf)."""
+def height_image(points, origin_x, origin_y, pixel_size, jump, point_cell, top, mean):
+    """bin._height_image of the (N, 3) float64 points on the grid of top and mean ((rows, cols) float64,
+    filled here): point_cell (N,) as Grid.cells_of; mean z per cell (summed in point order, as
+    np.bincount), highest z; NaN for cells without points and for spikes (bin._drop_spikes: more than
+    jump above the float32 highest of their 8 neighbours, jump added in float32 as numpy adds a Python
+    float to float32, or no measured neighbour)."""
+    rows, cols = top.shape
+    count = np.zeros(rows * cols, np.int64)
+    total = np.zeros(rows * cols, np.float64)
+    high = np.full(rows * cols, -np.inf)
     for i in range(points.shape[0]):
         cell = _cell_of(points[i, 0], points[i, 1], origin_x, origin_y, pixel_size, rows, cols)
         point_cell[i] = cell
@@ -87,8 +94,26 @@ def bin_points(points, origin_x, origin_y, pixel_size, rows, cols, point_cell, c
             z = points[i, 2]
             count[cell] += 1
             total[cell] += z
-            if z > top[cell]:
-                top[cell] = z
+            if z > high[cell]:
+                high[cell] = z
+    jump32 = np.float32(jump)
+    for r in range(rows):
+        for c in range(cols):
+            cell = r * cols + c
+            if count[cell] == 0:
+                top[r, c] = mean[r, c] = np.nan
+                continue
+            neighbours = -np.inf
+            for nr in range(max(r - 1, 0), min(r + 2, rows)):
+                for nc in range(max(c - 1, 0), min(c + 2, cols)):
+                    other = nr * cols + nc
+                    if other != cell and count[other] > 0:
+                        neighbours = max(neighbours, np.float32(high[other]))
+            if high[cell] <= np.float64(np.float32(neighbours) + jump32):
+                top[r, c] = high[cell]
+                mean[r, c] = total[cell] / np.float64(count[cell])
+            else:
+                top[r, c] = mean[r, c] = np.nan
 
 
 @_jit
@@ -190,3 +215,79 @@ def inlier_counts(heights, offsets, threshold, counts):
     for p in range(heights.shape[0]):
         for h in range(heights.shape[1]):
             counts[h] += abs(heights[p, h] + offsets[h]) < threshold
+
+
+@_jit
+def _gather_ring(flat, cell, offsets, around):
+    """The 8 neighbours of cell into around, 0 for those without data; returns how many have data."""
+    number = 0
+    for j in range(8):
+        value = flat[cell + offsets[j]]
+        finite = np.isfinite(value)
+        around[j] = value if finite else np.float32(0.0)
+        number += finite
+    return number
+
+
+@_jit
+def fill_holes_in_surfaces(padded, steps):
+    """bin._fill_holes_in_surfaces in place: padded (rows + 2, cols + 2) float32 is the height image in a
+    NaN frame. Each of `steps` passes, the cells without data (inside the frame) that have at least 5 of
+    their 8 neighbours measured take their mean, all from the heights before the pass. In the first pass
+    (every cell) the sum and the division are float32 as cv2.filter2D and numpy do them (the sum in the
+    ring's row-major order); in the later ones (only the cells next to those just filled) as the numpy
+    code's: float32 summed pairwise as numpy sums 8, ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)),
+    divided in float64."""
+    rows, width = padded.shape
+    flat = padded.ravel()
+    offsets = np.array([-width - 1, -width, -width + 1, -1, 1, width - 1, width, width + 1])
+    marked = np.zeros(flat.shape[0], np.bool_)
+    candidates = np.empty(flat.shape[0], np.int64)
+    values = np.empty(flat.shape[0], np.float32)
+    around = np.empty(8, np.float32)
+    if steps < 1:
+        return
+    taken = 0
+    for r in range(1, rows - 1):
+        for c in range(1, width - 1):
+            cell = r * width + c
+            if np.isfinite(flat[cell]):
+                continue
+            number = _gather_ring(flat, cell, offsets, around)
+            if number >= 5:
+                total = np.float32(0.0)
+                for j in range(8):
+                    total += around[j]
+                candidates[taken] = cell
+                values[taken] = total / np.float32(number)
+                taken += 1
+    for k in range(taken):
+        flat[candidates[k]] = values[k]
+    filled = candidates[:taken].copy()
+    for _ in range(steps - 1):
+        if filled.shape[0] == 0:
+            return
+        # The cells without data inside the frame next to a cell just filled, each once.
+        num = 0
+        for cell in filled:
+            for offset in offsets:
+                neighbour = cell + offset
+                r, c = neighbour // width, neighbour % width
+                if 0 < r < rows - 1 and 0 < c < width - 1 and not marked[neighbour] and not np.isfinite(flat[neighbour]):
+                    marked[neighbour] = True
+                    candidates[num] = neighbour
+                    num += 1
+        taken = 0
+        for k in range(num):
+            cell = candidates[k]
+            marked[cell] = False
+            number = _gather_ring(flat, cell, offsets, around)
+            if number >= 5:
+                total = (((around[0] + around[1]) + (around[2] + around[3]))
+                         + ((around[4] + around[5]) + (around[6] + around[7])))
+                candidates[taken] = cell
+                values[taken] = np.float32(np.float64(total) / np.float64(number))
+                taken += 1
+        for k in range(taken):
+            flat[candidates[k]] = values[k]
+        filled = candidates[:taken].copy()

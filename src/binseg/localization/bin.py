@@ -214,18 +214,18 @@ def _pixel_for(xy: np.ndarray, low_xy, high_xy, points_per_cell: float) -> float
 def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
     """points : (M, 3) float64, finite."""
     kernels = compiled_kernels()
-    top = np.full(grid.num_cells, -np.inf)
     if kernels is not None:
         cell = np.empty(len(points), np.int64)
-        count, total = np.zeros(grid.num_cells, np.int64), np.zeros(grid.num_cells)
-        kernels.bin_points(points, *grid.origin_xy, grid.pixel_size, *grid.shape, cell, count, total, top)
-    else:
-        cell = grid.cells_of(points)
-        inside = cell >= 0
-        index, z = cell[inside], points[inside, 2]
-        count = np.bincount(index, minlength=grid.num_cells)
-        total = np.bincount(index, weights=z, minlength=grid.num_cells)
-        np.maximum.at(top, index, z)
+        top, mean = np.empty(grid.shape), np.empty(grid.shape)
+        kernels.height_image(points, *grid.origin_xy, grid.pixel_size, SPIKE_JUMP, cell, top, mean)
+        return _HeightImage(grid=grid, top=top, mean=mean, points=points, point_cell=cell)
+    cell = grid.cells_of(points)
+    inside = cell >= 0
+    index, z = cell[inside], points[inside, 2]
+    count = np.bincount(index, minlength=grid.num_cells)
+    total = np.bincount(index, weights=z, minlength=grid.num_cells)
+    top = np.full(grid.num_cells, -np.inf)
+    np.maximum.at(top, index, z)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(count > 0, total / np.maximum(count, 1), np.nan).reshape(grid.shape)
     top = np.where(count > 0, top, np.nan).reshape(grid.shape)
@@ -234,7 +234,11 @@ def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
     return _HeightImage(grid=grid, top=top, mean=mean, points=points, point_cell=cell)
 
 
-def _drop_spikes(height: np.ndarray, *, jump: float = 0.02) -> np.ndarray:
+#: A cell this much (metres) above all eight neighbours is a spike (see _drop_spikes).
+SPIKE_JUMP = 0.02
+
+
+def _drop_spikes(height: np.ndarray, *, jump: float = SPIKE_JUMP) -> np.ndarray:
     """Cells more than `jump` (metres) above all eight neighbours, or with no measured neighbour, become
     empty: one stray point per cell (a flying pixel, a reflection) would otherwise stand as a post."""
     ring = np.ones((3, 3), np.uint8)
@@ -905,6 +909,12 @@ def _fill_holes_in_surfaces(top: np.ndarray, *, steps: int) -> np.ndarray:
     """top with cells without data that have at least 5 of their 8 neighbours measured given their mean,
     `steps` times: a dropout on a rim top fills in from all round, while a shadow along a wall (measured
     on one side only) stays empty, so the first rim cell past it still marks the edge."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        padded = np.full((top.shape[0] + 2, top.shape[1] + 2), np.nan, np.float32)
+        padded[1:-1, 1:-1] = top
+        kernels.fill_holes_in_surfaces(padded, steps)
+        return padded[1:-1, 1:-1].astype(np.float64)
     height = top.astype(np.float32)
     measured = np.isfinite(height)
     if measured.all() or steps < 1:
