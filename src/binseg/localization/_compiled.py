@@ -291,3 +291,66 @@ def fill_holes_in_surfaces(padded, steps):
         for k in range(taken):
             flat[candidates[k]] = values[k]
         filled = candidates[:taken].copy()
+
+
+@_jit
+def grow_missing(height, exits, steps):
+    """bin._fill_missing's growing, in place: `steps` times, each cell of the (rows, cols) float32 height
+    without data and not an exit takes the highest measured height among its 8 neighbours, all from the
+    heights before the step (cv2.dilate of the measured cells, its border included)."""
+    rows, cols = height.shape
+    missing = np.empty(rows * cols, np.int64)
+    num = 0
+    for r in range(rows):
+        for c in range(cols):
+            if not np.isfinite(height[r, c]) and not exits[r, c]:
+                missing[num] = r * cols + c
+                num += 1
+    values = np.empty(rows * cols, np.float32)
+    for _ in range(steps):
+        if num == 0:
+            return
+        for k in range(num):
+            r, c = missing[k] // cols, missing[k] % cols
+            # cv2.dilate's border is the lowest float32, which is finite: a cell on the image's edge always
+            # takes a height, that one at least.
+            on_edge = r == 0 or r == rows - 1 or c == 0 or c == cols - 1
+            grown = np.float32(-3.4028234663852886e38) if on_edge else np.float32(-np.inf)
+            for nr in range(max(r - 1, 0), min(r + 2, rows)):
+                for nc in range(max(c - 1, 0), min(c + 2, cols)):
+                    if np.isfinite(height[nr, nc]):
+                        grown = max(grown, height[nr, nc])
+            values[k] = grown
+        kept = 0
+        for k in range(num):
+            if values[k] > -np.inf:
+                height[missing[k] // cols, missing[k] % cols] = values[k]
+            else:
+                missing[kept] = missing[k]
+                kept += 1
+        num = kept
+
+
+@_jit
+def pooled_spill_heights(top, exits, out):
+    """bin._pooled_spill_heights into out (rows, cols) float32: top (rows, cols) float32 max-pooled 2 x 2
+    over its measured cells that are no exits (-inf for a block without any: a way out), its spill heights
+    (spill_heights, the marker started as bin._spill_heights starts it), back at full size."""
+    rows, cols = top.shape
+    pooled_rows, pooled_cols = (rows + 1) // 2, (cols + 1) // 2
+    height = np.full((pooled_rows, pooled_cols), -np.inf, np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            if not exits[r, c] and np.isfinite(top[r, c]):
+                height[r // 2, c // 2] = max(height[r // 2, c // 2], top[r, c])
+    marker = np.full((pooled_rows, pooled_cols), np.inf, np.float32)
+    for r in range(pooled_rows):
+        for c in range(pooled_cols):
+            if height[r, c] == -np.inf:
+                marker[r, c] = -np.inf
+            elif r == 0 or r == pooled_rows - 1 or c == 0 or c == pooled_cols - 1:
+                marker[r, c] = height[r, c]
+    spill_heights(height, marker)
+    for r in range(rows):
+        for c in range(cols):
+            out[r, c] = marker[r // 2, c // 2]

@@ -409,7 +409,10 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: b
     a blotch on a floor the floor's. Cells still without data after that stay NaN, or with fill_all take
     the height of the nearest cell filled (one distance transform instead of many more steps)."""
     height = np.where(exits, np.nan, top).astype(np.float32)
-    for _ in range(steps):
+    kernels = compiled_kernels()
+    if kernels is not None:
+        kernels.grow_missing(height, exits, steps)
+    for _ in range(0 if kernels is not None else steps):
         missing = ~np.isfinite(height) & ~exits
         if not missing.any():
             break
@@ -460,6 +463,11 @@ MAX_FLOOR_TILT_DEG = 6.0
 def _pooled_spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     """_spill_heights on the image max-pooled 2 x 2 (an eighth of the work; walls only thicken, so water
     spills no lower), back at full size."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        out = np.empty(top.shape, np.float32)
+        kernels.pooled_spill_heights(top, exits, out)
+        return out
     rows, cols = top.shape
     padded_rows, padded_cols = rows + rows % 2, cols + cols % 2
     height = np.full((padded_rows, padded_cols), np.nan, dtype=np.float32)
