@@ -77,6 +77,17 @@ def occupied_cells(points, origin_x, origin_y, pixel_size, rows, cols):
 
 
 @_jit
+def ray_cells(origins, directions, t, origin_x, origin_y, pixel_size, rows, cols, cell):
+    """bin._ray_cells into cell (K, T): the cell of origins[k] + t[j] * directions[k] ((K, 2), (T,) float64),
+    the product and the sum in float64 as numpy forms them (no fused multiply-add), -1 off the grid."""
+    for k in range(origins.shape[0]):
+        for j in range(t.shape[0]):
+            x = origins[k, 0] + t[j] * directions[k, 0]
+            y = origins[k, 1] + t[j] * directions[k, 1]
+            cell[k, j] = _cell_of(x, y, origin_x, origin_y, pixel_size, rows, cols)
+
+
+@_jit
 def height_image(points, origin_x, origin_y, pixel_size, jump, point_cell, top, mean):
     """bin._height_image of the (N, 3) float64 points on the grid of top and mean ((rows, cols) float64,
     filled here): point_cell (N,) as Grid.cells_of; mean z per cell (summed in point order, as
@@ -96,24 +107,24 @@ def height_image(points, origin_x, origin_y, pixel_size, jump, point_cell, top, 
             total[cell] += z
             if z > high[cell]:
                 high[cell] = z
+    # The float32 highest z of each cell in a frame of -inf (no point there), for the 8-neighbour maxima.
+    framed = np.full((rows + 2, cols + 2), -np.inf, np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            if count[r * cols + c] > 0:
+                framed[r + 1, c + 1] = np.float32(high[r * cols + c])
     jump32 = np.float32(jump)
     for r in range(rows):
         for c in range(cols):
             cell = r * cols + c
+            top[r, c] = mean[r, c] = np.nan
             if count[cell] == 0:
-                top[r, c] = mean[r, c] = np.nan
                 continue
-            neighbours = -np.inf
-            for nr in range(max(r - 1, 0), min(r + 2, rows)):
-                for nc in range(max(c - 1, 0), min(c + 2, cols)):
-                    other = nr * cols + nc
-                    if other != cell and count[other] > 0:
-                        neighbours = max(neighbours, np.float32(high[other]))
-            if high[cell] <= np.float64(np.float32(neighbours) + jump32):
+            neighbours = max(max(max(framed[r, c], framed[r, c + 1]), max(framed[r, c + 2], framed[r + 1, c])),
+                             max(max(framed[r + 1, c + 2], framed[r + 2, c]), max(framed[r + 2, c + 1], framed[r + 2, c + 2])))
+            if high[cell] <= np.float64(neighbours + jump32):
                 top[r, c] = high[cell]
                 mean[r, c] = total[cell] / np.float64(count[cell])
-            else:
-                top[r, c] = mean[r, c] = np.nan
 
 
 @_jit

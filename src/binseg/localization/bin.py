@@ -328,12 +328,8 @@ def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03
 def _data_hull(measured: np.ndarray) -> np.ndarray:
     """(rows, cols) bool: the cells inside the convex hull of the measured cells (the hull of each row's
     first and last measured cell: the same hull, from far fewer points)."""
-    rows = np.flatnonzero(measured.any(axis=1))
-    first = np.argmax(measured[rows], axis=1)
-    last = measured.shape[1] - 1 - np.argmax(measured[rows, ::-1], axis=1)
-    ends = np.column_stack([np.concatenate([first, last]), np.concatenate([rows, rows])]).astype(np.int32)
     out = np.zeros(measured.shape, np.uint8)
-    cv2.fillConvexPoly(out, cv2.convexHull(ends), 1)
+    cv2.fillConvexPoly(out, cv2.convexHull(_row_ends(measured)), 1)
     return out.astype(bool) | measured
 
 
@@ -394,10 +390,18 @@ def _view_centre(points: np.ndarray, sample: np.ndarray) -> np.ndarray:
     return np.array([np.median(sample[:, 0]), np.median(sample[:, 1])])
 
 
+def _row_ends(mask: np.ndarray) -> np.ndarray:
+    """(2 R, 2) int32 (col, row) of each of the R rows' first and last cell of the mask: their convex hull is
+    the mask's (and fills the same cells), from far fewer points."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    first = np.argmax(mask[rows], axis=1)
+    last = mask.shape[1] - 1 - np.argmax(mask[rows, ::-1], axis=1)
+    return np.column_stack([np.concatenate([first, last]), np.concatenate([rows, rows])]).astype(np.int32)
+
+
 def _hull_mask(mask: np.ndarray) -> np.ndarray:
     """(rows, cols) bool: the cells inside the convex hull of the mask's cells."""
-    rows, cols = np.nonzero(mask)
-    hull = cv2.convexHull(np.column_stack([cols, rows]).astype(np.int32))
+    hull = cv2.convexHull(_row_ends(mask))
     out = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(out, hull, 1)
     return out.astype(bool) | mask
@@ -710,6 +714,16 @@ def _near_points(points: np.ndarray, low, high, max_points: int) -> np.ndarray:
     return flat[index[:: max(1, len(index) // max_points)]].astype(np.float64)
 
 
+def _in_box(points: np.ndarray, low, high) -> np.ndarray:
+    """The rows of (N, 3) float64 points with low <= (x, y) <= high, in their order."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # _near_points' kernel: one pass, no masks
+        return kernels.near_points(points.reshape(-1), 1, float(low[0]), float(low[1]), float(high[0]),
+                                   float(high[1]), len(points) + 1)
+    x, y = points[:, 0], points[:, 1]
+    return points[(x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1])]
+
+
 def _running_median(position: np.ndarray, values: np.ndarray, valid: np.ndarray, half_width: float,
                     period: float) -> np.ndarray:
     """The running median over +-half_width of the valid values along a closed curve whose samples lie at
@@ -750,8 +764,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     high = np.array([x[cs.max()], y[rs.max()]]) + pixel
     flat = points.reshape(-1, 3)
     # The rim height from the detection subsample (already at hand), then one pass over the cloud.
-    sx, sy = sample_points[:, 0], sample_points[:, 1]
-    sample = sample_points[(sx >= low[0] - 0.05) & (sx <= high[0] + 0.05) & (sy >= low[1] - 0.05) & (sy <= high[1] + 0.05)]
+    sample = _in_box(sample_points, low - 0.05, high + 0.05)
     rim_guess = float(np.percentile(plane_height(plane, sample), 95)) if len(sample) > 20 else 0.5
     # Search width: a wall drafted MAX_DRAFT_DEG from `level` to the rim, parts lying against it, wall
     # and rim tops, two cells.
@@ -805,8 +818,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     start_back = HULL_ROUNDING + RAY_INSET * fine_pixel
     origins = curve - start_back * normals
     t = np.arange(0.0, reach, step)
-    probes = origins[:, None, :] + t[None, :, None] * normals[:, None, :]          # (K, T, 2)
-    cell = grid.cells_of(probes.reshape(-1, 2)).reshape(len(curve), len(t))
+    cell = _ray_cells(grid, origins, normals, t)                                   # (K, T)
     on_grid = cell >= 0
     cell = np.maximum(cell, 0)
     values = np.where(on_grid, raw_above.ravel()[cell], np.nan)
@@ -907,6 +919,17 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
         polygon = _mask_outline(interior, grid)
     return _Outline(polygon=polygon, rim_height=rim, rim_coverage=coverage, pixel=fine_pixel,
                     interior_low=interior, grid=grid, rim_points=rim_points)
+
+
+def _ray_cells(grid: Grid, origins: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(K, T) Grid.cells_of of the probes origins[k] + t[j] * directions[k] (metres; -1 off the grid)."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # no (K, T, 2) array of probes, and one pass instead of cells_of's ten
+        cell = np.empty((len(origins), len(t)), np.int64)
+        kernels.ray_cells(origins, directions, t, *grid.origin_xy, grid.pixel_size, *grid.shape, cell)
+        return cell
+    probes = origins[:, None, :] + t[None, :, None] * directions[:, None, :]      # (K, T, 2)
+    return grid.cells_of(probes.reshape(-1, 2)).reshape(len(origins), len(t))
 
 
 #: Passes of _fill_holes_in_surfaces (each fills one more cell in from a hole's border).
