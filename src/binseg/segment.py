@@ -91,6 +91,9 @@ class Segmenter:
         from binseg.projection import warm_up
 
         warm_up()  # load the compiled projection kernels now (about 0.6 s, once a process), not in the first scan
+        if self.localize:  # and the bin detection's (about 0.3 s more)
+            from binseg.localization.bin import warm_up as warm_up_detection
+            warm_up_detection()
 
     @classmethod
     def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",

@@ -796,7 +796,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     coarse_row = coarse.cells_of(np.column_stack([np.full(len(fy), coarse.origin_xy[0]), fy])) // coarse.shape[1]
     seed = np.zeros(grid.shape, dtype=bool)
     cols_in, rows_in = np.flatnonzero(coarse_col >= 0), np.flatnonzero(coarse_row >= 0)
-    seed[np.ix_(rows_in, cols_in)] = core[np.ix_(coarse_row[rows_in], coarse_col[cols_in])]
+    if len(rows_in) and len(cols_in):
+        # Both are ranges (a coarse cell is monotone in a fine centre): slices, not np.ix_.
+        seed[rows_in[0]:rows_in[-1] + 1, cols_in[0]:cols_in[-1] + 1] = (
+            core.take(coarse_row[rows_in], axis=0).take(coarse_col[cols_in], axis=1))
     outside = _unseen_outside(image.top, fine_pixel)
     num, labels = cv2.connectedComponents((np.isfinite(above) & ~wall).view(np.uint8), connectivity=4)
     seed_counts = np.bincount(labels[seed & ~wall], minlength=num)
@@ -908,7 +911,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     if np.isfinite(offsets).sum() < 10:
         return None
     polygon = _polygon_from_offsets(curve, normals, offsets, step)
-    rim_cells = np.unique(cell[at_rim & seen[:, None]])
+    # The sorted distinct cells, as np.unique gives them, by marking the grid (no sort).
+    rim_mark = np.zeros(grid.num_cells, dtype=bool)
+    rim_mark[cell[at_rim & seen[:, None]]] = True
+    rim_cells = np.flatnonzero(rim_mark)
     rim_points = np.column_stack([fx[rim_cells % grid.shape[1]], fy[rim_cells // grid.shape[1]],
                                   surface.ravel()[rim_cells]])
     coverage = float(seen[walled].mean())
@@ -1269,3 +1275,16 @@ def _flat_detection(image: _HeightImage, planes, is_flat: np.ndarray, centre: np
                         floor_polygon_xy=outline, rim_z=surface_z, floor_z=surface_z, roi=_roi(outline, roi_margin),
                         confidence=float(np.clip(size * grid.pixel_size ** 2 / 0.05, 0.0, 1.0)),
                         diagnostics=diagnostics)
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's disk cache) the detection kernels now, for float32 and float64 clouds,
+    so that the first scan does not pay for it; True when the compiled kernels are in use."""
+    if compiled_kernels() is None:
+        return False
+    from binseg.localization.scenes import ToteScene, make_tote_scene
+
+    points = make_tote_scene(ToteScene(num_parts=2, spacing=0.01))
+    for dtype in (np.float32, np.float64):
+        detect_bin(points.astype(dtype))
+    return True
