@@ -324,3 +324,37 @@ def test_detect_bin_on_a_flat_surface_is_the_same_with_and_without_the_kernels()
 
 def test_warm_up_loads_the_kernels():
     assert bin_module.warm_up() is True
+
+
+@pytest.mark.parametrize("shape", [(40, 60), (1, 1), (1, 12), (7, 1)])
+def test_above_and_cell_noise_match_numpy(shape):
+    rng = np.random.default_rng(8)
+    grid = Grid(origin_xy=(0.1, -0.2), pixel_size=0.004, shape=shape)
+    image = bin_module._HeightImage(grid=grid, top=None, mean=None, points=np.zeros((0, 3)),
+                                    point_cell=np.zeros(0, np.int64))
+    height = rng.normal(0.1, 0.05, shape)
+    height[rng.random(shape) < 0.3] = np.nan
+    plane = np.array([0.01, -0.02, 0.9997, -0.1])
+    compiled, plain = both(bin_module._above, image, plane, height)
+    assert np.array_equal(compiled, plain, equal_nan=True)
+    compiled, plain = both(bin_module._cell_noise, height)
+    assert compiled == plain
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_ray_runs_match_numpy(seed):
+    """The walls, rims and occluders along (K, T) rays of heights (NaN: no data) with exterior probes."""
+    rng = np.random.default_rng(300 + seed)
+    num_rays, count = int(rng.integers(1, 30)), int(rng.integers(1, 60))
+    values = rng.integers(-3, 12, (num_rays, count)) * 0.01
+    values[rng.random(values.shape) < 0.15] = np.nan
+    exterior = rng.random(values.shape) < 0.05
+    compiled, plain = both(bin_module._wall_runs, values, exterior, 0.03)
+    for a, b in zip(compiled, plain):
+        assert np.array_equal(a, b)
+    wall_start, wall_end, _ = compiled
+    compiled, plain = both(bin_module._run_values_within, values, wall_start, wall_end, 0.02, 0.06)
+    assert np.array_equal(compiled, plain)
+    compiled, plain = both(bin_module._rim_runs, values, wall_start, wall_end, 0.05, 0.08)
+    for a, b in zip(compiled, plain):
+        assert np.array_equal(a, b)

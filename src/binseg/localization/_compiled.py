@@ -88,6 +88,29 @@ def ray_cells(origins, directions, t, origin_x, origin_y, pixel_size, rows, cols
 
 
 @_jit
+def above_plane(x, y, height, a, b, c, d, out):
+    """bin._above into out (rows, cols): ((x a + y b) + height c) + d per cell, in float64 and in numpy's
+    order (no fused multiply-add). x (cols,), y (rows,) cell centres; height (rows, cols) float64."""
+    for r in range(height.shape[0]):
+        for col in range(height.shape[1]):
+            out[r, col] = ((x[col] * a + y[r] * b) + height[r, col] * c) + d
+
+
+@_jit
+def neighbour_differences(mean, out):
+    """bin._cell_noise's finite differences of horizontally adjacent cells, row by row, into out; returns
+    how many."""
+    count = 0
+    for r in range(mean.shape[0]):
+        for c in range(mean.shape[1] - 1):
+            difference = mean[r, c + 1] - mean[r, c]
+            if np.isfinite(difference):
+                out[count] = difference
+                count += 1
+    return count
+
+
+@_jit
 def height_image(points, origin_x, origin_y, pixel_size, jump, point_cell, top, mean):
     """bin._height_image of the (N, 3) float64 points on the grid of top and mean ((rows, cols) float64,
     filled here): point_cell (N,) as Grid.cells_of; mean z per cell (summed in point order, as
@@ -365,3 +388,58 @@ def pooled_spill_heights(top, exits, out):
     for r in range(rows):
         for c in range(cols):
             out[r, c] = marker[r // 2, c // 2]
+
+
+@_jit
+def wall_runs(values, exterior, level, wall_start, wall_end, highest):
+    """bin._wall_runs into wall_start, wall_end and highest (K,), one ray at a time."""
+    num_rays, count = values.shape
+    for k in range(num_rays):
+        start = count
+        for j in range(count):
+            if values[k, j] >= level:   # False for NaN
+                start = j
+                break
+        end = count
+        for j in range(start + 1, count):
+            if exterior[k, j]:
+                end = j
+                break
+        top = -np.inf
+        for j in range(start, end):
+            if np.isfinite(values[k, j]):
+                top = max(top, values[k, j])
+        wall_start[k], wall_end[k], highest[k] = start, end, top
+
+
+@_jit
+def run_values_within(values, wall_start, wall_end, low, high, out):
+    """bin._run_values_within into out; returns how many."""
+    num = 0
+    for k in range(values.shape[0]):
+        for j in range(wall_start[k], min(wall_end[k], values.shape[1])):
+            value = values[k, j]
+            if np.isfinite(value) and value >= low and value <= high:
+                out[num] = value
+                num += 1
+    return num
+
+
+@_jit
+def rim_runs(values, wall_start, wall_end, low, high, last_high, at_rim, inner, outer):
+    """bin._rim_runs into last_high, inner, outer (K,) and at_rim (K, T), zeros on entry."""
+    num_rays, count = values.shape
+    for k in range(num_rays):
+        end = min(wall_end[k], count)
+        last = -1
+        for j in range(wall_start[k], end):
+            if values[k, j] > high:   # False for NaN
+                last = j
+        first, final = count, -1
+        for j in range(max(wall_start[k], last + 1), end):
+            value = values[k, j]
+            if value >= low and value <= high:
+                at_rim[k, j] = True
+                first = min(first, j)
+                final = j
+        last_high[k], inner[k], outer[k] = last, first, final

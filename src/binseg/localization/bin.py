@@ -252,11 +252,16 @@ def _drop_spikes(height: np.ndarray, *, jump: float = SPIKE_JUMP) -> np.ndarray:
 def _cell_noise(mean: np.ndarray) -> float:
     """Robust spread (sigma, metres) of a cell's mean height about its neighbours': differences of
     horizontally adjacent cells on surfaces are noise, walls are few."""
-    difference = (mean[:, 1:] - mean[:, :-1]).ravel()
-    difference = difference[np.isfinite(difference)]
-    if len(difference) < 10:
+    kernels = compiled_kernels()
+    if kernels is not None:  # one pass, no (rows, cols) temporaries
+        out = np.empty(mean.size, np.float64)
+        size = np.abs(out[:kernels.neighbour_differences(mean, out)])
+    else:
+        difference = (mean[:, 1:] - mean[:, :-1]).ravel()
+        size = np.abs(difference[np.isfinite(difference)])
+    if len(size) < 10:
         return 0.0
-    return float(1.4826 * np.median(np.abs(difference)) / np.sqrt(2.0))
+    return float(1.4826 * np.median(size) / np.sqrt(2.0))
 
 
 def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg: float = 30.0) -> np.ndarray:
@@ -271,7 +276,13 @@ def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg
 
 
 def _above(image: _HeightImage, plane: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """(rows, cols) float64 height of each cell's (rows, cols) `height` above the plane."""
     x, y = image.grid.cell_centres()
+    kernels = compiled_kernels()
+    if kernels is not None and height.dtype == np.float64 and height.ndim == 2:
+        out = np.empty(height.shape)
+        kernels.above_plane(x, y, height, *(float(v) for v in plane), out)
+        return out
     return (x[None, :] * plane[0] + y[:, None] * plane[1]) + height * plane[2] + plane[3]
 
 
@@ -844,15 +855,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     leaves_view = (_dilate(view_edge | (outside if touches_edge else False), 2).ravel()[cell] | ~on_grid)
     index = np.arange(len(t))[None, :]
     count = len(t)
-
-    def first(condition):
-        return np.where(condition.any(axis=1), np.argmax(condition, axis=1), count)
-
-    with np.errstate(invalid="ignore"):
-        wall_start = first(values >= level)
-        wall_end = first(exterior & (index > wall_start[:, None]))
-        in_run = (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
-        highest = np.max(np.where(in_run, values, -np.inf), axis=1)
+    wall_start, wall_end, highest = _wall_runs(values, exterior, level)
     walled = np.isfinite(highest)
     if walled.sum() < 10:
         return None
@@ -861,17 +864,11 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     # The highest cell of a noisy run lies above the rim top by a few sigma: the rim is the median of the
     # run cells near the median highest one (the rim top holds most of them).
     rough = float(np.median(highest[walled]))
-    with np.errstate(invalid="ignore"):
-        near_top = in_run & (values >= rough - 2 * margin) & (values <= rough + occluder)
-    rim = float(np.median(values[near_top])) if near_top.any() else rough
-    with np.errstate(invalid="ignore"):
-        high = in_run & (values > rim + occluder)
-        # Only what lies beyond the last cell far above the rim (a part standing out, a gripper) counts.
-        last_high = np.where(high.any(axis=1), count - 1 - np.argmax(high[:, ::-1], axis=1), -1)
-        at_rim = in_run & (values >= rim - margin) & (values <= rim + occluder) & (index > last_high[:, None])
-    seen = at_rim.any(axis=1)
-    inner = first(at_rim)
-    outer = count - 1 - first(at_rim[:, ::-1])
+    near_top = _run_values_within(values, wall_start, wall_end, rough - 2 * margin, rough + occluder)
+    rim = float(np.median(near_top)) if len(near_top) else rough
+    # Only what lies beyond the last cell far above the rim (a part standing out, a gripper) counts.
+    last_high, at_rim, inner, outer = _rim_runs(values, wall_start, wall_end, rim - margin, rim + occluder)
+    seen = inner < count
     # The rim top's outer edge is its last cell at rim height, and a part leaning on the wall as high as
     # the rim moves the first one in, never the last. So the rim's inner edge is also the outer outline
     # (robust, see _polygon_from_offsets) taken in by the rim top's width, measured square to that outline
@@ -881,7 +878,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     clear = seen & (last_high < 0)
     # Rays that leave the view before any wall: the outline follows the interior there (the outer outline
     # lies a rim width beyond it, as if a rim were there).
-    opens = ~walled & (first(leaves_view) < wall_start)
+    opens = ~walled & (_first(leaves_view) < wall_start)
     rough_width = float(np.median(outer[clear] - inner[clear])) * step if clear.any() else 0.0
     outer_offsets = np.where(seen, outer * step - start_back,
                              np.where(opens, rough_width - HULL_ROUNDING, np.nan))
@@ -894,7 +891,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     depth_in = np.where(on_grid, to_outside.ravel()[cell], 0.0)            # (K, T) distance inside the outline
     inner_depth = depth_in[np.arange(len(curve)), np.minimum(inner, count - 1)]
     width = float(np.median(inner_depth[clear])) if clear.any() else 0.0
-    from_outer = first((depth_in <= width + fine_pixel / 2) & (index <= outer[:, None]))
+    from_outer = _first((depth_in <= width + fine_pixel / 2) & (index <= outer[:, None]))
     slack = max(0.006, margin) / step
     # Rays that see less of the rim top than its width (its inner part lies in a dropout) also take the
     # outer edge less the width.
@@ -936,6 +933,66 @@ def _ray_cells(grid: Grid, origins: np.ndarray, directions: np.ndarray, t: np.nd
         return cell
     probes = origins[:, None, :] + t[None, :, None] * directions[:, None, :]      # (K, T, 2)
     return grid.cells_of(probes.reshape(-1, 2)).reshape(len(origins), len(t))
+
+
+def _first(condition: np.ndarray) -> np.ndarray:
+    """(K,) the index of each row's first True of a (K, T) bool array, T where it has none."""
+    return np.where(condition.any(axis=1), np.argmax(condition, axis=1), condition.shape[1])
+
+
+def _wall_runs(values: np.ndarray, exterior: np.ndarray, level: float):
+    """Per ray of the (K, T) heights above the floor (NaN: off the grid or no data) and exterior cells:
+    (wall_start: its first probe at least `level` high, T if none; wall_end: its first exterior probe beyond
+    that, T if none; highest: the highest finite height from wall_start to before wall_end, -inf if none)."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # one pass along each ray instead of a dozen over the (K, T) arrays
+        wall_start, wall_end = np.empty(len(values), np.int64), np.empty(len(values), np.int64)
+        highest = np.empty(len(values))
+        kernels.wall_runs(values, exterior, level, wall_start, wall_end, highest)
+        return wall_start, wall_end, highest
+    index = np.arange(values.shape[1])[None, :]
+    with np.errstate(invalid="ignore"):
+        wall_start = _first(values >= level)
+        wall_end = _first(exterior & (index > wall_start[:, None]))
+        in_run = (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
+        highest = np.max(np.where(in_run, values, -np.inf), axis=1)
+    return wall_start, wall_end, highest
+
+
+def _in_run(values: np.ndarray, wall_start: np.ndarray, wall_end: np.ndarray) -> np.ndarray:
+    index = np.arange(values.shape[1])[None, :]
+    return (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
+
+
+def _run_values_within(values: np.ndarray, wall_start, wall_end, low: float, high: float) -> np.ndarray:
+    """The heights of the (K, T) values between each ray's wall_start and wall_end within [low, high]
+    (row by row; a median of them does not depend on the order)."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        out = np.empty(values.size)
+        return out[:kernels.run_values_within(values, wall_start, wall_end, low, high, out)]
+    with np.errstate(invalid="ignore"):
+        return values[_in_run(values, wall_start, wall_end) & (values >= low) & (values <= high)]
+
+
+def _rim_runs(values: np.ndarray, wall_start, wall_end, low: float, high: float):
+    """Per ray, along its run from wall_start to before wall_end: (last_high: its last probe above `high`,
+    -1 if none; at_rim (K, T): the probes beyond that within [low, high]; inner, outer: the first and the
+    last of them, T and -1 if none)."""
+    count = values.shape[1]
+    kernels = compiled_kernels()
+    if kernels is not None:
+        last_high, inner, outer = (np.empty(len(values), np.int64) for _ in range(3))
+        at_rim = np.zeros(values.shape, dtype=bool)
+        kernels.rim_runs(values, wall_start, wall_end, low, high, last_high, at_rim, inner, outer)
+        return last_high, at_rim, inner, outer
+    index = np.arange(count)[None, :]
+    in_run = _in_run(values, wall_start, wall_end)
+    with np.errstate(invalid="ignore"):
+        above = in_run & (values > high)
+        last_high = np.where(above.any(axis=1), count - 1 - np.argmax(above[:, ::-1], axis=1), -1)
+        at_rim = in_run & (values >= low) & (values <= high) & (index > last_high[:, None])
+    return last_high, at_rim, _first(at_rim), count - 1 - _first(at_rim[:, ::-1])
 
 
 #: Passes of _fill_holes_in_surfaces (each fills one more cell in from a hole's border).
