@@ -25,7 +25,7 @@ from scipy import ndimage
 
 from binseg._checks import InputError
 from binseg.localization.extent import robust_extent
-from binseg.localization.plane import (angle_between_deg, fit_plane, plane_height, plane_tilt_deg, plane_z,
+from binseg.localization.plane import (angle_between_deg, compiled_kernels, fit_plane, plane_height, plane_tilt_deg, plane_z,
                                        upward_planes)
 from binseg.types import Grid, finite_rows
 
@@ -147,6 +147,15 @@ def interior_mask(points: np.ndarray, polygon_xy: np.ndarray, floor_plane: np.nd
     return mask.reshape(shape)
 
 
+# --- compiled kernels (binseg.localization._compiled) ---------------------------------------------------
+
+def _flat_view(points: np.ndarray) -> np.ndarray | None:
+    """The (3 N,) view of (N, 3) float32 / float64 points that the kernels read, or None (other dtypes)."""
+    if points.dtype not in (np.float32, np.float64):
+        return None
+    return np.ascontiguousarray(points).reshape(-1)
+
+
 # --- height images -------------------------------------------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
@@ -164,6 +173,10 @@ class _HeightImage:
 def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
     step = max(1, len(flat) // max_points)
+    kernels, view = compiled_kernels(), _flat_view(flat)
+    if kernels is not None and view is not None:
+        out = np.empty((-(-len(flat) // step), 3), np.float64)
+        return out[:kernels.subsample(view, step, out)]
     sample = flat[::step]
     return sample[finite_rows(sample)].astype(np.float64)
 
@@ -188,12 +201,24 @@ def _pixel_for(xy: np.ndarray, low_xy, high_xy, points_per_cell: float) -> float
     area = max(float(np.prod(np.asarray(high_xy) - np.asarray(low_xy))), 1e-9)
     probe = np.sqrt(4.0 * area / max(len(xy), 1))
     grid = _grid_over(low_xy, high_xy, probe)
-    cell = grid.cells_of(xy)
-    occupied = np.count_nonzero(np.bincount(cell[cell >= 0], minlength=grid.num_cells)) * probe ** 2
+    kernels = compiled_kernels()
+    if kernels is not None and xy.dtype == np.float64:
+        num_occupied = kernels.occupied_cells(xy, *grid.origin_xy, grid.pixel_size, *grid.shape)
+    else:
+        cell = grid.cells_of(xy)
+        num_occupied = np.count_nonzero(np.bincount(cell[cell >= 0], minlength=grid.num_cells))
+    occupied = num_occupied * probe ** 2
     return float(np.sqrt(points_per_cell * occupied / max(len(xy), 1)))
 
 
 def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
+    """points : (M, 3) float64, finite."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        cell = np.empty(len(points), np.int64)
+        top, mean = np.empty(grid.shape), np.empty(grid.shape)
+        kernels.height_image(points, *grid.origin_xy, grid.pixel_size, SPIKE_JUMP, cell, top, mean)
+        return _HeightImage(grid=grid, top=top, mean=mean, points=points, point_cell=cell)
     cell = grid.cells_of(points)
     inside = cell >= 0
     index, z = cell[inside], points[inside, 2]
@@ -209,7 +234,11 @@ def _height_image(points: np.ndarray, grid: Grid) -> _HeightImage:
     return _HeightImage(grid=grid, top=top, mean=mean, points=points, point_cell=cell)
 
 
-def _drop_spikes(height: np.ndarray, *, jump: float = 0.02) -> np.ndarray:
+#: A cell this much (metres) above all eight neighbours is a spike (see _drop_spikes).
+SPIKE_JUMP = 0.02
+
+
+def _drop_spikes(height: np.ndarray, *, jump: float = SPIKE_JUMP) -> np.ndarray:
     """Cells more than `jump` (metres) above all eight neighbours, or with no measured neighbour, become
     empty: one stray point per cell (a flying pixel, a reflection) would otherwise stand as a post."""
     ring = np.ones((3, 3), np.uint8)
@@ -223,11 +252,16 @@ def _drop_spikes(height: np.ndarray, *, jump: float = 0.02) -> np.ndarray:
 def _cell_noise(mean: np.ndarray) -> float:
     """Robust spread (sigma, metres) of a cell's mean height about its neighbours': differences of
     horizontally adjacent cells on surfaces are noise, walls are few."""
-    difference = (mean[:, 1:] - mean[:, :-1]).ravel()
-    difference = difference[np.isfinite(difference)]
-    if len(difference) < 10:
+    kernels = compiled_kernels()
+    if kernels is not None:  # one pass, no (rows, cols) temporaries
+        out = np.empty(mean.size, np.float64)
+        size = np.abs(out[:kernels.neighbour_differences(mean, out)])
+    else:
+        difference = (mean[:, 1:] - mean[:, :-1]).ravel()
+        size = np.abs(difference[np.isfinite(difference)])
+    if len(size) < 10:
         return 0.0
-    return float(1.4826 * np.median(np.abs(difference)) / np.sqrt(2.0))
+    return float(1.4826 * np.median(size) / np.sqrt(2.0))
 
 
 def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg: float = 30.0) -> np.ndarray:
@@ -242,7 +276,13 @@ def _flat_cells(height: np.ndarray, pixel: float, *, noise: float, max_slope_deg
 
 
 def _above(image: _HeightImage, plane: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """(rows, cols) float64 height of each cell's (rows, cols) `height` above the plane."""
     x, y = image.grid.cell_centres()
+    kernels = compiled_kernels()
+    if kernels is not None and height.dtype == np.float64 and height.ndim == 2:
+        out = np.empty(height.shape)
+        kernels.above_plane(x, y, height, *(float(v) for v in plane), out)
+        return out
     return (x[None, :] * plane[0] + y[:, None] * plane[1]) + height * plane[2] + plane[3]
 
 
@@ -299,12 +339,8 @@ def _unseen_outside(height: np.ndarray, pixel: float, *, min_width: float = 0.03
 def _data_hull(measured: np.ndarray) -> np.ndarray:
     """(rows, cols) bool: the cells inside the convex hull of the measured cells (the hull of each row's
     first and last measured cell: the same hull, from far fewer points)."""
-    rows = np.flatnonzero(measured.any(axis=1))
-    first = np.argmax(measured[rows], axis=1)
-    last = measured.shape[1] - 1 - np.argmax(measured[rows, ::-1], axis=1)
-    ends = np.column_stack([np.concatenate([first, last]), np.concatenate([rows, rows])]).astype(np.int32)
     out = np.zeros(measured.shape, np.uint8)
-    cv2.fillConvexPoly(out, cv2.convexHull(ends), 1)
+    cv2.fillConvexPoly(out, cv2.convexHull(_row_ends(measured)), 1)
     return out.astype(bool) | measured
 
 
@@ -361,13 +397,22 @@ def _view_centre(points: np.ndarray, sample: np.ndarray) -> np.ndarray:
             window = window[finite_rows(window)]
             if len(window):
                 return np.median(window[:, :2], axis=0)
-    return np.median(sample[:, :2], axis=0)
+    # Per column: np.median along axis 0 of the (N, 3) array partitions strided copies, twice as slow.
+    return np.array([np.median(sample[:, 0]), np.median(sample[:, 1])])
+
+
+def _row_ends(mask: np.ndarray) -> np.ndarray:
+    """(2 R, 2) int32 (col, row) of each of the R rows' first and last cell of the mask: their convex hull is
+    the mask's (and fills the same cells), from far fewer points."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    first = np.argmax(mask[rows], axis=1)
+    last = mask.shape[1] - 1 - np.argmax(mask[rows, ::-1], axis=1)
+    return np.column_stack([np.concatenate([first, last]), np.concatenate([rows, rows])]).astype(np.int32)
 
 
 def _hull_mask(mask: np.ndarray) -> np.ndarray:
     """(rows, cols) bool: the cells inside the convex hull of the mask's cells."""
-    rows, cols = np.nonzero(mask)
-    hull = cv2.convexHull(np.column_stack([cols, rows]).astype(np.int32))
+    hull = cv2.convexHull(_row_ends(mask))
     out = np.zeros(mask.shape, np.uint8)
     cv2.fillConvexPoly(out, hull, 1)
     return out.astype(bool) | mask
@@ -379,7 +424,10 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: b
     a blotch on a floor the floor's. Cells still without data after that stay NaN, or with fill_all take
     the height of the nearest cell filled (one distance transform instead of many more steps)."""
     height = np.where(exits, np.nan, top).astype(np.float32)
-    for _ in range(steps):
+    kernels = compiled_kernels()
+    if kernels is not None:
+        kernels.grow_missing(height, exits, steps)
+    for _ in range(0 if kernels is not None else steps):
         missing = ~np.isfinite(height) & ~exits
         if not missing.any():
             break
@@ -408,6 +456,10 @@ def _spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     for edge in (np.s_[0, :], np.s_[-1, :], np.s_[:, 0], np.s_[:, -1]):
         marker[edge] = height[edge]
     marker[~np.isfinite(height)] = -np.inf
+    kernels = compiled_kernels()
+    if kernels is not None:
+        kernels.spill_heights(height, marker)
+        return marker
     # Reconstruction by erosion: each pass lowers the water one cell further in from the ways out.
     for _ in range(4 * sum(height.shape)):
         before = marker
@@ -426,6 +478,11 @@ MAX_FLOOR_TILT_DEG = 6.0
 def _pooled_spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     """_spill_heights on the image max-pooled 2 x 2 (an eighth of the work; walls only thicken, so water
     spills no lower), back at full size."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        out = np.empty(top.shape, np.float32)
+        kernels.pooled_spill_heights(top, exits, out)
+        return out
     rows, cols = top.shape
     padded_rows, padded_cols = rows + rows % 2, cols + cols % 2
     height = np.full((padded_rows, padded_cols), np.nan, dtype=np.float32)
@@ -563,18 +620,21 @@ def _choose(candidates: list[_Candidate], grid: Grid) -> _Candidate:
     return min(candidates, key=key)
 
 
-def _refit_floor(image: _HeightImage, plane: np.ndarray, region: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
-    cell = image.point_cell
-    inside = cell >= 0
-    in_region = np.zeros(len(cell), dtype=bool)
-    in_region[inside] = region.ravel()[cell[inside]]
-    near = in_region
+def _region_points(image: _HeightImage, region: np.ndarray) -> np.ndarray:
+    """(K, 3) the binned points in the region's cells, in their order (one gather: the cell -1 of a point
+    off the grid picks the False appended after the cells)."""
+    return image.points[np.append(region.ravel(), False)[image.point_cell]]
+
+
+def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
+    """The plane refit on the points (the region's) near it, twice, and their rms distance from it."""
+    near = np.zeros(len(points), dtype=bool)
     for band in (2 * tolerance, tolerance):
-        near = in_region & (np.abs(plane_height(plane, image.points)) < band)
+        near = np.abs(plane_height(plane, points)) < band
         if near.sum() < 3:
             break
-        plane = fit_plane(image.points[near])
-    residual = plane_height(plane, image.points[near]) if near.sum() else np.zeros(1)
+        plane = fit_plane(points[near])
+    residual = plane_height(plane, points[near]) if near.sum() else np.zeros(1)
     return plane, float(np.sqrt(np.mean(residual ** 2)))
 
 
@@ -583,7 +643,7 @@ def _refit_floor(image: _HeightImage, plane: np.ndarray, region: np.ndarray, tol
 MIN_RIM_CELLS, MIN_RIM_COVERAGE = 50, 0.5
 
 
-def _level_with_rim(image: _HeightImage, plane: np.ndarray, region: np.ndarray, rim_points: np.ndarray, *,
+def _level_with_rim(region_points: np.ndarray, plane: np.ndarray, rim_points: np.ndarray, *,
                     tolerance: float) -> np.ndarray:
     """The floor parallel to the rim: a bin's floor and rim are parallel, and the rim, seen all round,
     sets the tilt better than a floor that parts mostly cover. The rim plane is fit to the cells found at
@@ -599,10 +659,7 @@ def _level_with_rim(image: _HeightImage, plane: np.ndarray, region: np.ndarray, 
         rim = fit_plane(rim_points[near])
     if angle_between_deg(rim, plane) > MAX_FLOOR_TILT_DEG:
         return plane
-    cell = image.point_cell
-    in_region = np.zeros(len(cell), dtype=bool)
-    in_region[cell >= 0] = region.ravel()[cell[cell >= 0]]
-    floor = image.points[in_region & (np.abs(plane_height(plane, image.points)) < tolerance)]
+    floor = region_points[np.abs(plane_height(plane, region_points)) < tolerance]
     if len(floor) < 3:
         return plane
     offset = -float(np.median(floor @ rim[:3]))
@@ -654,13 +711,28 @@ class _Outline:
 
 def _near_points(points: np.ndarray, low, high, max_points: int) -> np.ndarray:
     flat = points.reshape(-1, 3)
-    flat = flat[:: max(1, len(flat) // (4 * max_points))]
+    stride = max(1, len(flat) // (4 * max_points))
+    kernels, view = compiled_kernels(), _flat_view(flat)
+    if kernels is not None and view is not None:
+        return kernels.near_points(view, stride, float(low[0]), float(low[1]), float(high[0]), float(high[1]),
+                                   max_points)
+    flat = flat[::stride]
     x, y, z = flat[:, 0], flat[:, 1], flat[:, 2]
     with np.errstate(invalid="ignore"):
         near = (x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1]) & np.isfinite(z)
     # The strided indices first: copying every near point only to drop most of them costs a pass.
     index = np.flatnonzero(near)
     return flat[index[:: max(1, len(index) // max_points)]].astype(np.float64)
+
+
+def _in_box(points: np.ndarray, low, high) -> np.ndarray:
+    """The rows of (N, 3) float64 points with low <= (x, y) <= high, in their order."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # _near_points' kernel: one pass, no masks
+        return kernels.near_points(points.reshape(-1), 1, float(low[0]), float(low[1]), float(high[0]),
+                                   float(high[1]), len(points) + 1)
+    x, y = points[:, 0], points[:, 1]
+    return points[(x >= low[0]) & (x <= high[0]) & (y >= low[1]) & (y <= high[1])]
 
 
 def _running_median(position: np.ndarray, values: np.ndarray, valid: np.ndarray, half_width: float,
@@ -703,8 +775,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     high = np.array([x[cs.max()], y[rs.max()]]) + pixel
     flat = points.reshape(-1, 3)
     # The rim height from the detection subsample (already at hand), then one pass over the cloud.
-    sx, sy = sample_points[:, 0], sample_points[:, 1]
-    sample = sample_points[(sx >= low[0] - 0.05) & (sx <= high[0] + 0.05) & (sy >= low[1] - 0.05) & (sy <= high[1] + 0.05)]
+    sample = _in_box(sample_points, low - 0.05, high + 0.05)
     rim_guess = float(np.percentile(plane_height(plane, sample), 95)) if len(sample) > 20 else 0.5
     # Search width: a wall drafted MAX_DRAFT_DEG from `level` to the rim, parts lying against it, wall
     # and rim tops, two cells.
@@ -736,7 +807,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     coarse_row = coarse.cells_of(np.column_stack([np.full(len(fy), coarse.origin_xy[0]), fy])) // coarse.shape[1]
     seed = np.zeros(grid.shape, dtype=bool)
     cols_in, rows_in = np.flatnonzero(coarse_col >= 0), np.flatnonzero(coarse_row >= 0)
-    seed[np.ix_(rows_in, cols_in)] = core[np.ix_(coarse_row[rows_in], coarse_col[cols_in])]
+    if len(rows_in) and len(cols_in):
+        # Both are ranges (a coarse cell is monotone in a fine centre): slices, not np.ix_.
+        seed[rows_in[0]:rows_in[-1] + 1, cols_in[0]:cols_in[-1] + 1] = (
+            core.take(coarse_row[rows_in], axis=0).take(coarse_col[cols_in], axis=1))
     outside = _unseen_outside(image.top, fine_pixel)
     num, labels = cv2.connectedComponents((np.isfinite(above) & ~wall).view(np.uint8), connectivity=4)
     seed_counts = np.bincount(labels[seed & ~wall], minlength=num)
@@ -758,8 +832,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     start_back = HULL_ROUNDING + RAY_INSET * fine_pixel
     origins = curve - start_back * normals
     t = np.arange(0.0, reach, step)
-    probes = origins[:, None, :] + t[None, :, None] * normals[:, None, :]          # (K, T, 2)
-    cell = grid.cells_of(probes.reshape(-1, 2)).reshape(len(curve), len(t))
+    cell = _ray_cells(grid, origins, normals, t)                                   # (K, T)
     on_grid = cell >= 0
     cell = np.maximum(cell, 0)
     values = np.where(on_grid, raw_above.ravel()[cell], np.nan)
@@ -782,15 +855,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     leaves_view = (_dilate(view_edge | (outside if touches_edge else False), 2).ravel()[cell] | ~on_grid)
     index = np.arange(len(t))[None, :]
     count = len(t)
-
-    def first(condition):
-        return np.where(condition.any(axis=1), np.argmax(condition, axis=1), count)
-
-    with np.errstate(invalid="ignore"):
-        wall_start = first(values >= level)
-        wall_end = first(exterior & (index > wall_start[:, None]))
-        in_run = (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
-        highest = np.max(np.where(in_run, values, -np.inf), axis=1)
+    wall_start, wall_end, highest = _wall_runs(values, exterior, level)
     walled = np.isfinite(highest)
     if walled.sum() < 10:
         return None
@@ -799,17 +864,11 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     # The highest cell of a noisy run lies above the rim top by a few sigma: the rim is the median of the
     # run cells near the median highest one (the rim top holds most of them).
     rough = float(np.median(highest[walled]))
-    with np.errstate(invalid="ignore"):
-        near_top = in_run & (values >= rough - 2 * margin) & (values <= rough + occluder)
-    rim = float(np.median(values[near_top])) if near_top.any() else rough
-    with np.errstate(invalid="ignore"):
-        high = in_run & (values > rim + occluder)
-        # Only what lies beyond the last cell far above the rim (a part standing out, a gripper) counts.
-        last_high = np.where(high.any(axis=1), count - 1 - np.argmax(high[:, ::-1], axis=1), -1)
-        at_rim = in_run & (values >= rim - margin) & (values <= rim + occluder) & (index > last_high[:, None])
-    seen = at_rim.any(axis=1)
-    inner = first(at_rim)
-    outer = count - 1 - first(at_rim[:, ::-1])
+    near_top = _run_values_within(values, wall_start, wall_end, rough - 2 * margin, rough + occluder)
+    rim = float(np.median(near_top)) if len(near_top) else rough
+    # Only what lies beyond the last cell far above the rim (a part standing out, a gripper) counts.
+    last_high, at_rim, inner, outer = _rim_runs(values, wall_start, wall_end, rim - margin, rim + occluder)
+    seen = inner < count
     # The rim top's outer edge is its last cell at rim height, and a part leaning on the wall as high as
     # the rim moves the first one in, never the last. So the rim's inner edge is also the outer outline
     # (robust, see _polygon_from_offsets) taken in by the rim top's width, measured square to that outline
@@ -819,7 +878,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     clear = seen & (last_high < 0)
     # Rays that leave the view before any wall: the outline follows the interior there (the outer outline
     # lies a rim width beyond it, as if a rim were there).
-    opens = ~walled & (first(leaves_view) < wall_start)
+    opens = ~walled & (_first(leaves_view) < wall_start)
     rough_width = float(np.median(outer[clear] - inner[clear])) * step if clear.any() else 0.0
     outer_offsets = np.where(seen, outer * step - start_back,
                              np.where(opens, rough_width - HULL_ROUNDING, np.nan))
@@ -832,7 +891,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     depth_in = np.where(on_grid, to_outside.ravel()[cell], 0.0)            # (K, T) distance inside the outline
     inner_depth = depth_in[np.arange(len(curve)), np.minimum(inner, count - 1)]
     width = float(np.median(inner_depth[clear])) if clear.any() else 0.0
-    from_outer = first((depth_in <= width + fine_pixel / 2) & (index <= outer[:, None]))
+    from_outer = _first((depth_in <= width + fine_pixel / 2) & (index <= outer[:, None]))
     slack = max(0.006, margin) / step
     # Rays that see less of the rim top than its width (its inner part lies in a dropout) also take the
     # outer edge less the width.
@@ -849,7 +908,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     if np.isfinite(offsets).sum() < 10:
         return None
     polygon = _polygon_from_offsets(curve, normals, offsets, step)
-    rim_cells = np.unique(cell[at_rim & seen[:, None]])
+    # The sorted distinct cells, as np.unique gives them, by marking the grid (no sort).
+    rim_mark = np.zeros(grid.num_cells, dtype=bool)
+    rim_mark[cell[at_rim & seen[:, None]]] = True
+    rim_cells = np.flatnonzero(rim_mark)
     rim_points = np.column_stack([fx[rim_cells % grid.shape[1]], fy[rim_cells // grid.shape[1]],
                                   surface.ravel()[rim_cells]])
     coverage = float(seen[walled].mean())
@@ -862,6 +924,77 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
                     interior_low=interior, grid=grid, rim_points=rim_points)
 
 
+def _ray_cells(grid: Grid, origins: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(K, T) Grid.cells_of of the probes origins[k] + t[j] * directions[k] (metres; -1 off the grid)."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # no (K, T, 2) array of probes, and one pass instead of cells_of's ten
+        cell = np.empty((len(origins), len(t)), np.int64)
+        kernels.ray_cells(origins, directions, t, *grid.origin_xy, grid.pixel_size, *grid.shape, cell)
+        return cell
+    probes = origins[:, None, :] + t[None, :, None] * directions[:, None, :]      # (K, T, 2)
+    return grid.cells_of(probes.reshape(-1, 2)).reshape(len(origins), len(t))
+
+
+def _first(condition: np.ndarray) -> np.ndarray:
+    """(K,) the index of each row's first True of a (K, T) bool array, T where it has none."""
+    return np.where(condition.any(axis=1), np.argmax(condition, axis=1), condition.shape[1])
+
+
+def _wall_runs(values: np.ndarray, exterior: np.ndarray, level: float):
+    """Per ray of the (K, T) heights above the floor (NaN: off the grid or no data) and exterior cells:
+    (wall_start: its first probe at least `level` high, T if none; wall_end: its first exterior probe beyond
+    that, T if none; highest: the highest finite height from wall_start to before wall_end, -inf if none)."""
+    kernels = compiled_kernels()
+    if kernels is not None:  # one pass along each ray instead of a dozen over the (K, T) arrays
+        wall_start, wall_end = np.empty(len(values), np.int64), np.empty(len(values), np.int64)
+        highest = np.empty(len(values))
+        kernels.wall_runs(values, exterior, level, wall_start, wall_end, highest)
+        return wall_start, wall_end, highest
+    index = np.arange(values.shape[1])[None, :]
+    with np.errstate(invalid="ignore"):
+        wall_start = _first(values >= level)
+        wall_end = _first(exterior & (index > wall_start[:, None]))
+        in_run = (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
+        highest = np.max(np.where(in_run, values, -np.inf), axis=1)
+    return wall_start, wall_end, highest
+
+
+def _in_run(values: np.ndarray, wall_start: np.ndarray, wall_end: np.ndarray) -> np.ndarray:
+    index = np.arange(values.shape[1])[None, :]
+    return (index >= wall_start[:, None]) & (index < wall_end[:, None]) & np.isfinite(values)
+
+
+def _run_values_within(values: np.ndarray, wall_start, wall_end, low: float, high: float) -> np.ndarray:
+    """The heights of the (K, T) values between each ray's wall_start and wall_end within [low, high]
+    (row by row; a median of them does not depend on the order)."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        out = np.empty(values.size)
+        return out[:kernels.run_values_within(values, wall_start, wall_end, low, high, out)]
+    with np.errstate(invalid="ignore"):
+        return values[_in_run(values, wall_start, wall_end) & (values >= low) & (values <= high)]
+
+
+def _rim_runs(values: np.ndarray, wall_start, wall_end, low: float, high: float):
+    """Per ray, along its run from wall_start to before wall_end: (last_high: its last probe above `high`,
+    -1 if none; at_rim (K, T): the probes beyond that within [low, high]; inner, outer: the first and the
+    last of them, T and -1 if none)."""
+    count = values.shape[1]
+    kernels = compiled_kernels()
+    if kernels is not None:
+        last_high, inner, outer = (np.empty(len(values), np.int64) for _ in range(3))
+        at_rim = np.zeros(values.shape, dtype=bool)
+        kernels.rim_runs(values, wall_start, wall_end, low, high, last_high, at_rim, inner, outer)
+        return last_high, at_rim, inner, outer
+    index = np.arange(count)[None, :]
+    in_run = _in_run(values, wall_start, wall_end)
+    with np.errstate(invalid="ignore"):
+        above = in_run & (values > high)
+        last_high = np.where(above.any(axis=1), count - 1 - np.argmax(above[:, ::-1], axis=1), -1)
+        at_rim = in_run & (values >= low) & (values <= high) & (index > last_high[:, None])
+    return last_high, at_rim, _first(at_rim), count - 1 - _first(at_rim[:, ::-1])
+
+
 #: Passes of _fill_holes_in_surfaces (each fills one more cell in from a hole's border).
 HOLE_STEPS = 15
 
@@ -870,6 +1003,12 @@ def _fill_holes_in_surfaces(top: np.ndarray, *, steps: int) -> np.ndarray:
     """top with cells without data that have at least 5 of their 8 neighbours measured given their mean,
     `steps` times: a dropout on a rim top fills in from all round, while a shadow along a wall (measured
     on one side only) stays empty, so the first rim cell past it still marks the edge."""
+    kernels = compiled_kernels()
+    if kernels is not None:
+        padded = np.full((top.shape[0] + 2, top.shape[1] + 2), np.nan, np.float32)
+        padded[1:-1, 1:-1] = top
+        kernels.fill_holes_in_surfaces(padded, steps)
+        return padded[1:-1, 1:-1].astype(np.float64)
     height = top.astype(np.float32)
     measured = np.isfinite(height)
     if measured.all() or steps < 1:
@@ -1124,11 +1263,12 @@ def _bin_detection(points: np.ndarray, image: _HeightImage, best: _Candidate, is
                    tolerance: float, level: float, noise: float, rim_margin: float, roi_margin: float,
                    min_cells: int, seed: int) -> BinDetection:
     grid = image.grid
-    plane, floor_rms = _refit_floor(image, best.plane, best.region, tolerance)
+    region_points = _region_points(image, best.region)
+    plane, floor_rms = _refit_floor(region_points, best.plane, tolerance)
     outline = _outline(points, grid, best.region, plane, level=level, noise=noise, rim_margin=rim_margin,
                        touches_edge=best.touches_edge, sample_points=image.points)
     if outline is not None and outline.rim_coverage >= MIN_RIM_COVERAGE:
-        plane = _level_with_rim(image, plane, best.region, outline.rim_points, tolerance=tolerance)
+        plane = _level_with_rim(region_points, plane, outline.rim_points, tolerance=tolerance)
     above_top = _above(image, plane, image.top)
     if outline is not None:
         inner, rim_height, coverage = outline.polygon, outline.rim_height, outline.rim_coverage
@@ -1183,7 +1323,7 @@ def _flat_detection(image: _HeightImage, planes, is_flat: np.ndarray, centre: np
         if best is None or key < best[0]:
             best = (key, plane, patch, int(sizes[label]))
     _, plane, patch, size = best
-    plane, floor_rms = _refit_floor(image, plane, patch & np.isfinite(image.top), tolerance)
+    plane, floor_rms = _refit_floor(_region_points(image, patch & np.isfinite(image.top)), plane, tolerance)
     outline = _mask_outline(patch, grid)
     surface_z = float(plane_z(plane, outline.mean(axis=0, keepdims=True))[0])
     diagnostics = {"wall_height": 0.0, "floor_rms": round(floor_rms, 5), "floor_tilt_deg": round(plane_tilt_deg(plane), 3),
@@ -1192,3 +1332,16 @@ def _flat_detection(image: _HeightImage, planes, is_flat: np.ndarray, centre: np
                         floor_polygon_xy=outline, rim_z=surface_z, floor_z=surface_z, roi=_roi(outline, roi_margin),
                         confidence=float(np.clip(size * grid.pixel_size ** 2 / 0.05, 0.0, 1.0)),
                         diagnostics=diagnostics)
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's disk cache) the detection kernels now, for float32 and float64 clouds,
+    so that the first scan does not pay for it; True when the compiled kernels are in use."""
+    if compiled_kernels() is None:
+        return False
+    from binseg.localization.scenes import ToteScene, make_tote_scene
+
+    points = make_tote_scene(ToteScene(num_parts=2, spacing=0.01))
+    for dtype in (np.float32, np.float64):
+        detect_bin(points.astype(dtype))
+    return True
