@@ -227,14 +227,18 @@ def test_pooled_spill_heights_and_fill_missing_match_numpy(seed):
     assert compiled.dtype == plain.dtype and np.array_equal(compiled, plain)
 
 
-def test_fill_missing_gives_an_edge_cell_without_neighbours_the_dilation_border():
-    """cv2.dilate's border is the lowest float32, a finite height: an edge cell without measured neighbours
-    takes it (as the numpy code does); an inner one stays without data."""
+def test_fill_missing_leaves_cells_without_measured_neighbours_without_data():
+    """One step grows the measured cell into its 8 neighbours only; an edge cell far from it stays without
+    data (cv2.dilate's default border, the lowest float32, once gave edge cells that finite height)."""
     top = np.full((3, 5), np.nan)
     top[2, 4] = 0.1
     compiled, plain = both(bin_module._fill_missing, top, np.zeros(top.shape, bool), steps=1)
     assert np.array_equal(compiled, plain, equal_nan=True)
-    assert compiled[0, 0] == np.finfo(np.float32).min and compiled[1, 3] == np.float32(0.1)
+    expected = np.full((3, 5), np.nan, np.float32)
+    expected[1:, 3:] = 0.1
+    assert np.array_equal(compiled, expected, equal_nan=True)
+    compiled, plain = both(bin_module._fill_missing, top, np.zeros(top.shape, bool), steps=4)
+    assert np.array_equal(compiled, plain) and np.all(compiled == np.float32(0.1))
 
 
 @pytest.mark.parametrize("seed", range(30))

@@ -331,7 +331,7 @@ def fill_holes_in_surfaces(padded, steps):
 def grow_missing(height, exits, steps):
     """bin._fill_missing's growing, in place: `steps` times, each cell of the (rows, cols) float32 height
     without data and not an exit takes the highest measured height among its 8 neighbours, all from the
-    heights before the step (cv2.dilate of the measured cells, its border included)."""
+    heights before the step (cv2.dilate of the measured cells with a replicated border)."""
     rows, cols = height.shape
     missing = np.empty(rows * cols, np.int64)
     num = 0
@@ -346,10 +346,7 @@ def grow_missing(height, exits, steps):
             return
         for k in range(num):
             r, c = missing[k] // cols, missing[k] % cols
-            # cv2.dilate's border is the lowest float32, which is finite: a cell on the image's edge always
-            # takes a height, that one at least.
-            on_edge = r == 0 or r == rows - 1 or c == 0 or c == cols - 1
-            grown = np.float32(-3.4028234663852886e38) if on_edge else np.float32(-np.inf)
+            grown = np.float32(-np.inf)
             for nr in range(max(r - 1, 0), min(r + 2, rows)):
                 for nc in range(max(c - 1, 0), min(c + 2, cols)):
                     if np.isfinite(height[nr, nc]):

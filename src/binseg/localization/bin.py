@@ -431,7 +431,10 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: b
         missing = ~np.isfinite(height) & ~exits
         if not missing.any():
             break
-        grown = cv2.dilate(np.where(np.isfinite(height), height, -np.inf).astype(np.float32), _SQUARE)
+        # Replicated border: cv2.dilate's default constant border is the lowest float32, a finite height that
+        # an edge cell without measured neighbours would take.
+        grown = cv2.dilate(np.where(np.isfinite(height), height, -np.inf).astype(np.float32), _SQUARE,
+                           borderType=cv2.BORDER_REPLICATE)
         height = np.where(missing & np.isfinite(grown), grown, height)
     known = np.isfinite(height)
     rest = ~known & ~exits
