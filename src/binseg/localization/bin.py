@@ -629,15 +629,55 @@ def _region_points(image: _HeightImage, region: np.ndarray) -> np.ndarray:
     return image.points[np.append(region.ravel(), False)[image.point_cell]]
 
 
+def _floor_level(height: np.ndarray, tolerance: float) -> tuple[float, float]:
+    """(level, sigma) of a floor among the heights (metres) of points near it: the densest height within
+    +-tolerance (a histogram smoothed over a fifth of the tolerance) and the spread of the points below it.
+    What lies near a floor is one-sided: parts lying on it, the fillet band where it curves up into the
+    walls, a layer of part tops all stand above it, and only sensor noise reaches below. A mean or a median
+    of the points within a band is pulled up by all of them (by a centimetre and more in a full bin seen by
+    a noisy sensor); the mode of the floor's own points and the spread of the points under it are not."""
+    height = height[np.abs(height) < 2 * tolerance]
+    if len(height) < 10:
+        return (float(np.median(height)) if len(height) else 0.0), tolerance / 2.5
+    bin_width = tolerance / 20
+    edges = np.arange(-2 * tolerance, 2 * tolerance + bin_width, bin_width)
+    counts = ndimage.gaussian_filter1d(np.histogram(height, bins=edges)[0].astype(np.float64), 4.0, mode="constant")
+    centres = (edges[:-1] + edges[1:]) / 2
+    within = np.flatnonzero(np.abs(centres) <= tolerance)
+    peak = int(within[np.argmax(counts[within])])
+    level = float(centres[peak])
+    if 0 < peak < len(counts) - 1:   # the parabola's vertex through the peak and its neighbours: no bin steps
+        left, middle, right = counts[peak - 1:peak + 2]
+        curvature = left - 2 * middle + right
+        if curvature < 0:
+            level += float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) * bin_width
+    under = level - height[height < level]
+    sigma = float(1.4826 * np.median(under)) if len(under) >= 5 else tolerance / 2.5
+    return level, max(sigma, 1e-4)
+
+
 def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
-    """The plane refit on the points (the region's) near it, twice, and their rms distance from it."""
+    """The plane refit on the points (the region's) of the floor, and their rms distance from it: three
+    times, the points within 2.5 sigma of the floor's level (_floor_level: its mode, sigma the spread under
+    it), then the plane moved to the level along its normal (the band's mean would still lean up toward
+    the parts on the floor)."""
     near = np.zeros(len(points), dtype=bool)
-    for band in (2 * tolerance, tolerance):
-        near = np.abs(plane_height(plane, points)) < band
+    for _ in range(3):
+        height = plane_height(plane, points)
+        level, sigma = _floor_level(height, tolerance)
+        band = min(2.5 * sigma, tolerance)
+        near = np.abs(height - level) < band
         if near.sum() < 3:
             break
-        plane = fit_plane(points[near])
-    residual = plane_height(plane, points[near]) if near.sum() else np.zeros(1)
+        fitted = fit_plane(points[near])
+        if plane_tilt_deg(fitted) > MAX_FLOOR_TILT_DEG:
+            plane = np.append(plane[:3], plane[3] - level)
+            break
+        plane = fitted
+    height = plane_height(plane, points)
+    level, _ = _floor_level(height, tolerance)
+    plane = np.append(plane[:3], plane[3] - level)
+    residual = height[near] - level if near.sum() else np.zeros(1)
     return plane, float(np.sqrt(np.mean(residual ** 2)))
 
 
@@ -662,11 +702,19 @@ def _level_with_rim(region_points: np.ndarray, plane: np.ndarray, rim_points: np
         rim = fit_plane(rim_points[near])
     if angle_between_deg(rim, plane) > MAX_FLOOR_TILT_DEG:
         return plane
-    floor = region_points[np.abs(plane_height(plane, region_points)) < tolerance]
+    return _floor_along(region_points, plane, rim[:3], tolerance=tolerance)
+
+
+def _floor_along(region_points: np.ndarray, plane: np.ndarray, normal: np.ndarray, *, tolerance: float) -> np.ndarray:
+    """The floor plane with the given unit normal, at the level of the floor's points (those within
+    2 tolerance of `plane`) along it: their mode (see _floor_level), not their median. `plane` when too
+    few points are near it."""
+    floor = region_points[np.abs(plane_height(plane, region_points)) < 2 * tolerance]
     if len(floor) < 3:
         return plane
-    offset = -float(np.median(floor @ rim[:3]))
-    return np.append(rim[:3], offset)
+    offset = -float(np.median(floor @ normal))
+    level, _ = _floor_level(floor @ normal + offset, tolerance)
+    return np.append(normal, offset - level)
 
 
 #: The support is looked for this far around the bin, metres.
