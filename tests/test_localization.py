@@ -324,3 +324,56 @@ def test_data_hull_is_the_convex_hull_of_the_measured_cells():
     assert hull[4, 4] and hull[4, 9] and hull[2, 3]                  # inside
     assert not hull[0, 0] and not hull[8, 11] and not hull[1, 8]    # outside
     assert hull[measured].all()
+
+
+def _covered_floor(seed: int = 0):
+    """A 0.4 x 0.3 m floor z = 0.5 + 0.01 x - 0.02 y seen by a noisy sensor (8 mm sigma, a RealSense at a
+    metre), 85 % of it under parts lying on it whose tops stand 8-150 mm above it: what lies near a full
+    bin's floor stands above it, nothing below but noise."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform([-0.2, -0.15], [0.2, 0.15], (20_000, 2))
+    floor_z = 0.5 + 0.01 * xy[:, 0] - 0.02 * xy[:, 1]
+    covered = rng.random(len(xy)) < 0.85
+    lift = np.where(covered, rng.uniform(0.008, 0.15, len(xy)), 0.0)
+    z = floor_z + lift + rng.normal(0.0, 0.008, len(xy))
+    truth = np.array([-0.01, 0.02, 1.0, -0.5]) / np.linalg.norm([-0.01, 0.02, 1.0])
+    return np.column_stack([xy, z]), truth
+
+
+def test_a_floor_under_flat_parts_is_refit_at_its_own_level_not_the_bands_mean():
+    from binseg.localization.bin import _floor_level, _refit_floor
+    from binseg.localization.plane import angle_between_deg, fit_plane, plane_height
+
+    points, truth = _covered_floor()
+    start = np.array([0.0, 0.0, 1.0, -0.5])          # the level plane the candidate search gives
+    tolerance = 0.02                                  # 2.5 x the cell noise of such a sensor
+    centre = np.array([[0.0, 0.0, 0.5]])
+    # The old refit (by hand): least squares on the points within 2 tolerance of the plane, then within
+    # 1 tolerance: the parts in the band pull it a centimetre up.
+    old = start
+    for band in (2 * tolerance, tolerance):
+        old = fit_plane(points[np.abs(plane_height(old, points)) < band])
+    assert plane_height(old, centre)[0] < -0.008
+    plane, _ = _refit_floor(points, start, tolerance)
+    assert abs(plane_height(plane, centre)[0]) < 0.004       # at the centre, within 4 mm of the true floor
+    assert angle_between_deg(plane, truth) < 0.5
+    # The level alone: the mode of the heights, and sigma the spread under it (8 mm).
+    level, sigma = _floor_level(plane_height(truth, points), tolerance)
+    assert abs(level) < 0.004 and 0.006 < sigma < 0.011
+
+
+def test_a_floor_level_with_the_rim_sits_at_the_floors_mode():
+    from binseg.localization.bin import _level_with_rim
+    from binseg.localization.plane import plane_height
+
+    points, truth = _covered_floor(1)
+    # A rim 0.2 m above the floor, parallel to it, seen all round (a ring of cells).
+    angle = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    rim_xy = np.column_stack([0.22 * np.cos(angle), 0.17 * np.sin(angle)])
+    rim = np.column_stack([rim_xy, 0.7 + 0.01 * rim_xy[:, 0] - 0.02 * rim_xy[:, 1]])
+    plane = _level_with_rim(points, np.array([0.0, 0.0, 1.0, -0.505]), rim, tolerance=0.02)
+    assert np.allclose(plane[:3], truth[:3], atol=1e-6)
+    assert abs(plane[3] - truth[3]) < 0.004
+    # The old level (by hand): the median of the points within 1 tolerance of the plane, over 5 mm higher.
+    height = plane_height(truth, points)
+    assert np.median(height[np.abs(height - 0.005) < 0.02]) > 0.005

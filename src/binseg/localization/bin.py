@@ -658,15 +658,14 @@ def _floor_level(height: np.ndarray, tolerance: float) -> tuple[float, float]:
 
 def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
     """The plane refit on the points (the region's) of the floor, and their rms distance from it: three
-    times, the points within 2.5 sigma of the floor's level (_floor_level: its mode, sigma the spread under
-    it), then the plane moved to the level along its normal (the band's mean would still lean up toward
+    times, the points within the tolerance of the floor's level (_floor_level: its mode), then the plane
+    moved to the level along its normal (the band's mean would still lean up toward
     the parts on the floor)."""
     near = np.zeros(len(points), dtype=bool)
     for _ in range(3):
         height = plane_height(plane, points)
-        level, sigma = _floor_level(height, tolerance)
-        band = min(2.5 * sigma, tolerance)
-        near = np.abs(height - level) < band
+        level, _ = _floor_level(height, tolerance)
+        near = np.abs(height - level) < tolerance
         if near.sum() < 3:
             break
         fitted = fit_plane(points[near])
