@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # floor | evaluate | all (= uncropped, floor, evaluate; the shipped model) | flat (stage 6) | uncropped, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # flat | evaluate | all (= uncropped, floor, flat, evaluate; the shipped model) | uncropped, floor, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -141,9 +141,9 @@ if [[ $STEP == floor || $STEP == all ]]; then
   cp "$DATA/stage5_cal.pt" src/binseg/models/default.pt
 fi
 
-# Stage 6: stage 5 trained on more, with randomized scenes of large flat parts (plates, cartons, bent sheets up
+# Stage 6 (shipped): stage 5 trained on more, with randomized scenes of large flat parts (plates, cartons, bent sheets up
 # to 350 mm: `--workpiece random_flat`), whose flat tops span much of the view; held out: u3/test.
-if [[ $STEP == flat ]]; then
+if [[ $STEP == flat || $STEP == all ]]; then
   for i in $(seq 0 11); do
     "$BINSEG" simulate --randomize --out "$DATA/u3/train/$i-random_flat" --workpiece random_flat \
       --seed $((460 + i)) --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
@@ -156,6 +156,9 @@ if [[ $STEP == flat ]]; then
               --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
   "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* --out "$DATA/floor/run3" \
     --init-from "$DATA/floor/run2/best.pt" "${FLOOR_ARGS[@]}" --lr 3e-4 --max-minutes "${MINUTES8:-75}" --seed 4
+  "$BINSEG" calibrate --model "$DATA/floor/run3/best.pt" --no-progress --out "$DATA/stage6_cal.pt" \
+    --data "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/*
+  cp "$DATA/stage6_cal.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then
