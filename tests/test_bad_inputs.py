@@ -118,6 +118,13 @@ CASES = [
     ("evaluate-not-a-dataset", "evaluate --model {model} --data {tmp}/nothing --out {out}/report", r"no dataset\.json"),
     ("evaluate-worst-negative", "evaluate --model {model} --data {dataset} --out {out}/report --worst -1", r"worst"),
     ("evaluate-num-threads-zero", "evaluate --model {model} --data {dataset} --out {out}/report --num-threads 0", r"threads"),
+    ("evaluate-decision-margin-nan", "evaluate --model {model} --data {dataset} --out {out}/report --decision-margin nan", r"decision margin must be a number of logits"),
+    # --- calibrate ----------------------------------------------------------------------------------------
+    ("calibrate-missing-model", "calibrate --model {tmp}/none.pt --data {dataset} --out {out}/m.pt", r"none\.pt"),
+    ("calibrate-onnx-model", "calibrate --model {tmp}/m.onnx --data {dataset} --out {out}/m.pt", r"is an ONNX file; calibrate the \.pt checkpoint"),
+    ("calibrate-not-its-training-data", "calibrate --model {model} --data {dataset} --out {out}/m.pt", r"does not hold the validation scans"),
+    ("calibrate-truncated-scan", "calibrate --model {model} --data {dataset_cut} --all-scans --out {out}/m.pt --no-progress", r"cloud\.npz is damaged or truncated"),
+    ("segment-decision-margin-huge", "segment {cloud} --out {out} --decision-margin 1e6", r"decision margin must be a number of logits in -20\.\.20"),
     # --- autolabel ----------------------------------------------------------------------------------------
     ("autolabel-missing-empty", "autolabel --empty {tmp}/none.npy --filled {cloud} --out {out}", r"empty scan not found"),
     ("autolabel-filled-vertex-abc", "autolabel --empty {cloud} --filled {ply_vertex_abc} --out {out}", r"'element vertex abc' must read"),
