@@ -89,13 +89,15 @@ def main() -> None:
                                      "--split-file", str(split), "--lr", str(args.lr), "--batch-size", "2",
                                      "--crop-size", "160", "--max-minutes", str(args.minutes), "--gain", "0",
                                      "--tilt", "0.1", "--no-progress"], check=True)
-        # Localized as the given model recommends, before and after (a fine-tuned checkpoint does not carry it).
-        tuned = Segmenter.load(run / "best.pt", localize=shipped.localize)
-        last = Segmenter.load(run / "last.pt", localize=shipped.localize)
+        # Localized as the given model recommends, and with its decision margin, before and after (a fine-tuned
+        # checkpoint carries the recommendation to localize but no margin: calibration is a separate step).
+        tuned = Segmenter.load(run / "best.pt", localize=shipped.localize, decision_margin=shipped.decision_margin)
+        last = Segmenter.load(run / "last.pt", localize=shipped.localize, decision_margin=shipped.decision_margin)
         rows.append((scan.name, _point_miou(shipped, scan), _point_miou(tuned, scan), _point_miou(last, scan)))
     print(f"\nmodel: {args.model}; fine-tuned {args.minutes:g} min per held-out scan on the other "
           f"{len(scans) - 1} real scans (lr {args.lr:g}); checkpoint chosen on {len(val)} simulated dataset(s)\n")
-    print(f"localization: {'on' if shipped.localize else 'off'} (as the model recommends), before and after\n")
+    print(f"localization: {'on' if shipped.localize else 'off'} (as the model recommends), decision margin "
+          f"{shipped.decision_margin:g} (the model's), before and after\n")
     print("| held-out scan | point mean IoU, model as given | fine-tuned, checkpoint chosen on simulated scans | "
           "fine-tuned, last checkpoint |")
     print("| --- | ---: | ---: | ---: |")
