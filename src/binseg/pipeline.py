@@ -186,6 +186,7 @@ class Segmentation:
     region : the bin interior the labels were limited to (a binseg.localization Cell or BinDetection), or None.
     view : what the grid covers: "whole view" (the robust extent of the points), "roi", "bin" (the region's
         roi), or the located bin's surroundings when the whole view did not fit the frame (binseg.segment).
+    frame_logits : (2, s, s) float32 logits of the frame (binseg.evaluation.calibrate sweeps margins on them).
     """
 
     labels: np.ndarray
@@ -197,6 +198,7 @@ class Segmentation:
     timings_ms: dict = field(default_factory=dict)
     region: object | None = None
     view: str = "whole view"
+    frame_logits: np.ndarray | None = None
 
     @property
     def num_workpiece(self) -> int:
@@ -232,6 +234,20 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")
     frame_mask = logits_to_frame_mask(logits[0], decision_margin)
     middle = time.perf_counter()
+    frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points)
+    end = time.perf_counter()
+    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
+    num_missing = cloud.num_points - int(np.count_nonzero(cloud.is_valid))
+    num_outside = int(np.count_nonzero(prepared.depth_map.point_cell < 0)) - num_missing
+    return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
+                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=region,
+                        view=view, frame_logits=logits[0])
+
+
+def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, region,
+                                points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame mask, cell mask, (N,) point labels) of a frame mask, limited to a region's interior (None: no
+    limit): cells and points outside it are background."""
     cell_mask = frame_mask_to_cells(frame_mask, prepared)
     if region is not None:
         cell_mask = _keep_inside(region, cell_mask, prepared)
@@ -240,14 +256,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     if region is not None:
         # Only workpiece points can change, so only they are tested (a tenth of the points, typically).
         candidates = np.flatnonzero(labels == WORKPIECE)
-        labels[candidates[~region.interior_mask(cloud.points[candidates])]] = BACKGROUND
-    end = time.perf_counter()
-    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
-    num_missing = cloud.num_points - int(np.count_nonzero(cloud.is_valid))
-    num_outside = int(np.count_nonzero(prepared.depth_map.point_cell < 0)) - num_missing
-    return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
-                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=region,
-                        view=view)
+        labels[candidates[~region.interior_mask(points[candidates])]] = BACKGROUND
+    return frame_mask, cell_mask, labels
 
 
 def _keep_inside(region, cell_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:

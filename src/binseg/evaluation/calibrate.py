@@ -46,33 +46,15 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     difference = workpiece minus background logit of each point's pixel, eligible = points that a large
     enough difference would make workpiece (in the frame, inside the region when there is one). The labels
     at margin m are then exactly eligible & (difference > m) (tests check this against Segmenter)."""
-    from binseg.pipeline import _keep_inside, frame_mask_to_cells
-    from binseg.projection import mask_to_labels
+    from binseg.pipeline import frame_mask_to_region_labels
 
-    captured = []
-    original = segmenter._predict_logits
-
-    def capturing(batch):
-        logits = np.asarray(original(batch))
-        captured.append(logits)
-        return logits
-
-    segmenter._predict_logits = capturing
-    try:
-        result = segmenter.segment(cloud)
-    finally:
-        segmenter._predict_logits = original
+    result = segmenter.segment(cloud)
     prepared = result.prepared
-    logits = captured[-1][0]  # the frame that result.prepared holds (a wide view runs the network last)
+    logits = result.frame_logits
     difference = (logits[WORKPIECE] - logits[1 - WORKPIECE]).astype(np.float32)
     size = prepared.framing.frame_size
-    cells = frame_mask_to_cells(np.ones((size, size), bool), prepared)
-    if result.region is not None:
-        cells = _keep_inside(result.region, cells, prepared)
-    eligible = mask_to_labels(cells, prepared.depth_map) == WORKPIECE
-    if result.region is not None:
-        candidates = np.flatnonzero(eligible)
-        eligible[candidates[~result.region.interior_mask(cloud.points[candidates])]] = False
+    everything = np.ones((size, size), bool)
+    eligible = frame_mask_to_region_labels(everything, prepared, result.region, cloud.points)[2] == WORKPIECE
     cell_difference = prepared.framing.from_frame(difference, fill_value=-np.inf).ravel()
     point_cell = prepared.depth_map.point_cell
     point_difference = np.full(len(point_cell), -np.inf, np.float32)
