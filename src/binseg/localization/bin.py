@@ -345,11 +345,10 @@ def _data_hull(measured: np.ndarray) -> np.ndarray:
 
 
 def _mask_outline(mask: np.ndarray, grid: Grid) -> np.ndarray:
-    """(V, 2) CCW convex outline (metres) of a cell mask: the hull of its cells' corners."""
-    edge = mask & ~_erode(mask)
-    rows, cols = np.nonzero(edge if edge.any() else mask)
+    """(V, 2) CCW convex outline (metres) of a cell mask: the hull of its cells' corners (of each row's first
+    and last cell: the cells between lie inside their hull)."""
     corners = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
-    cell_xy = np.column_stack([cols, rows]).astype(np.float64)
+    cell_xy = _row_ends(mask).astype(np.float64)
     xy = (cell_xy[:, None, :] + corners[None]).reshape(-1, 2)
     hull = cv2.convexHull(xy.astype(np.float32), clockwise=False).reshape(-1, 2).astype(np.float64)
     simple = cv2.approxPolyDP(hull.astype(np.float32), 0.25, True).reshape(-1, 2).astype(np.float64)
