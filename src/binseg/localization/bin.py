@@ -500,13 +500,18 @@ def _pooled_spill_heights(top: np.ndarray, exits: np.ndarray) -> np.ndarray:
     return np.repeat(np.repeat(spill, 2, axis=0), 2, axis=1)[:rows, :cols]
 
 
-def _lowest_plane(xyz: np.ndarray, *, tolerance: float, min_cells: int, seed: int) -> np.ndarray | None:
+def _lowest_plane(xyz: np.ndarray, *, tolerance: float, min_cells: int, seed: int,
+                  support: np.ndarray | None = None) -> np.ndarray | None:
     """The floor under parts among (N, 3) flat cell tops of a basin: of the upward planes that RANSAC
     finds among the cells in the lower part of the height spread, the one with the most inliers of those
     with (almost) nothing below them (a plane tilted across floor and part tops has floor below it),
-    refit on its inliers."""
+    refit on its inliers. support : (M, 3) all measured cells of the basin (default: xyz), on which
+    "below" is counted, as _candidates counts it: a floor that parts almost cover shows few flat cells, and
+    a plane tilted across part tops can have few flat cells but many sloped ones (part edges, the floor
+    between parts) below it."""
     if len(xyz) < min_cells:
         return None
+    support = xyz if support is None else support
     low = xyz[xyz[:, 2] <= np.percentile(xyz[:, 2], 30) + 3 * tolerance]
     found = upward_planes(low, threshold=tolerance, min_inliers=max(3, min_cells // 2), max_planes=4, seed=seed,
                           max_tilt_deg=MAX_FLOOR_TILT_DEG, iterations=100, max_points=2000)
@@ -520,9 +525,9 @@ def _lowest_plane(xyz: np.ndarray, *, tolerance: float, min_cells: int, seed: in
         if plane_tilt_deg(plane) > MAX_FLOOR_TILT_DEG:
             continue
         height = plane_height(plane, xyz)
-        below = int((height < -2 * tolerance).sum())
-        key = (below > MAX_BELOW_SHARE * len(xyz), below if below > MAX_BELOW_SHARE * len(xyz) else 0,
-               -int((np.abs(height) < tolerance).sum()))
+        below = int((plane_height(plane, support) < -2 * tolerance).sum())
+        too_many = below > MAX_BELOW_SHARE * len(support)
+        key = (too_many, below if too_many else 0, -int((np.abs(height) < tolerance).sum()))
         if best_key is None or key < best_key:
             best, best_key = plane, key
     # A floor mostly covered by parts leaves a few cells at its level, fewer than a plane tilted across
@@ -558,7 +563,8 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
     # stay. So the ways out are the unseen regions beyond the data (outside the convex hull of the
     # measured cells: beyond the field of view or the working range); what lies between measured cells is
     # unknown, and unknown is taken as no lower than around it.
-    filled = _fill_missing(image.top, outside, steps=max(3, int(np.ceil(0.05 / pixel))), fill_all=True)
+    fill_steps = max(3, int(np.ceil(0.05 / pixel)))
+    filled = _fill_missing(image.top, outside, steps=fill_steps, fill_all=True)
     spill = _pooled_spill_heights(filled, outside | ~np.isfinite(filled))
     with np.errstate(invalid="ignore"):
         water = np.where(np.isfinite(filled), spill - filled, 0.0)
@@ -578,7 +584,9 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
             continue
         rs, cs = np.nonzero(region & is_flat)
         xyz = np.column_stack([x[cs], y[rs], image.mean[rs, cs]])
-        plane = _lowest_plane(xyz, tolerance=tolerance, min_cells=min_cells, seed=seed)
+        rm, cm = np.nonzero(region & measured)
+        plane = _lowest_plane(xyz, tolerance=tolerance, min_cells=min_cells, seed=seed,
+                              support=np.column_stack([x[cm], y[rm], image.mean[rm, cm]]))
         if plane is None:
             continue
         above = _above(image, plane, image.mean)
@@ -588,10 +596,14 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
         floor_cells = int(inlier.sum())
         if floor_cells < max(8, min_cells // 4) or below.sum() > MAX_BELOW_SHARE * max(int((region & measured).sum()), 1):
             continue
-        ring = _dilate(region, kernel=_CROSS) & ~region
+        # The border is looked at past cells without data (up to the fill's reach): a wall seen from far
+        # above or at a slant shadows the floor beside it, and the region then borders on that shadow
+        # (filled at the rim's height) all round; what holds the water is the wall beyond it.
+        reach = _reach_through_missing(region, ~measured & ~outside, fill_steps)
+        ring = _dilate(reach, kernel=_CROSS) & ~reach
         with np.errstate(invalid="ignore"):
             on_wall = int((ring & measured & (_above(image, plane, image.top) >= level)).sum())
-        on_edge = int((region & image_edge).sum() + (ring & outside).sum())
+        on_edge = int((reach & image_edge).sum() + (ring & outside).sum())
         on_missing = int((ring & ~measured & ~outside).sum())
         share = on_wall / max(on_wall + on_edge + 0.5 * on_missing, 1)
         if share < MIN_WALL_SHARE:
@@ -603,6 +615,19 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
             distance = float(np.sqrt(np.min((x[fc] - centre[0]) ** 2 + (y[fr] - centre[1]) ** 2)))
         found.append(_Candidate(plane, region, floor_cells, share, on_edge > 0, distance))
     return found
+
+
+def _reach_through_missing(region: np.ndarray, missing: np.ndarray, steps: int) -> np.ndarray:
+    """(rows, cols) bool: the region grown (4-connected) into the `missing` cells next to it, at most
+    `steps` cells (a geodesic dilation): the cells without data that lie between it and what is measured
+    around it."""
+    reach = region.copy()
+    for _ in range(steps):
+        grown = reach | (_dilate(reach, kernel=_CROSS) & missing)
+        if np.array_equal(grown, reach):
+            break
+        reach = grown
+    return reach
 
 
 #: Least share of a candidate interior's border that is wall (the rest: the view's edge, unseen regions).
