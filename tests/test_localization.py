@@ -377,3 +377,44 @@ def test_a_floor_level_with_the_rim_sits_at_the_floors_mode():
     # The old level (by hand): the median of the points within 1 tolerance of the plane, over 5 mm higher.
     height = plane_height(truth, points)
     assert np.median(height[np.abs(height - 0.005) < 0.02]) > 0.005
+
+
+@pytest.mark.parametrize("num_parts", [0, 6])
+def test_a_bin_whose_inner_walls_are_unseen_all_round_is_a_bin(num_parts):
+    """A sensor far above or at a slant sees the rim top and the floor's middle, not the inner walls nor
+    the floor beside them: the basin then borders on cells without data (filled at the rim's height) all
+    round. Those counted half against its wall share (0 of ~all measured: < 0.5), and the bin was taken for
+    a flat surface (by hand, with main's bin.py: kind flat_surface, outline 3-11 cm off). The border is
+    now looked at past them: the wall beyond holds the water."""
+    scene = ToteScene(num_parts=num_parts, draft_deg=5.0, spacing=0.004, hole_fraction=0.0, seed=4)
+    points = make_tote_scene(scene)
+    inside = (np.abs(points[:, 0]) < 0.28) & (np.abs(points[:, 1]) < 0.18)           # within the rim outline
+    below_rim = points[:, 2] < np.nanmax(points[:, 2]) - 0.01
+    band = (np.abs(points[:, 0]) > 0.24) | (np.abs(points[:, 1]) > 0.14)              # 4 cm in from the rim
+    points[inside & below_rim & band] = np.nan
+    detection = detect_bin(points)
+    _check_against_truth(detection, scene)
+    assert detection.diagnostics["wall_share"] > 0.9
+
+
+def test_a_floor_plane_is_no_slant_across_part_tops_with_floor_below_it():
+    """A full bin: few flat floor cells, many flat part tops on a slant (z = 12 mm + 0.05 x, 2.9 degrees)
+    and, between them, sloped cells (part sides, floor slivers) at the floor's level. Counted on the flat
+    cells only, the slant had almost nothing below it and became the floor (which _candidates, counting
+    all cells, then rejected: no bin); counted on all of the basin's cells it has, and the level plane
+    through the lowest cells is the floor."""
+    from binseg.localization.bin import _lowest_plane
+    from binseg.localization.plane import plane_tilt_deg
+
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(-0.2, -0.12, 20), rng.uniform(-0.15, 0.15, 20), rng.normal(0, 0.0005, 20)])
+    xy = rng.uniform([-0.2, -0.15], [0.2, 0.15], (120, 2))
+    tops = np.column_stack([xy, 0.012 + 0.05 * xy[:, 0] + rng.normal(0, 0.0005, 120)])
+    flat = np.vstack([floor, tops])
+    xy = rng.uniform([-0.2, -0.15], [0.2, 0.15], (300, 2))
+    support = np.vstack([flat, np.column_stack([xy, rng.uniform(0.0, 0.004, 300)])])
+    slant = _lowest_plane(flat, tolerance=0.005, min_cells=30, seed=0)
+    assert plane_tilt_deg(slant) > 2.5                       # the old count: the slant
+    plane = _lowest_plane(flat, tolerance=0.005, min_cells=30, seed=0, support=support)
+    assert plane_tilt_deg(plane) < 0.5
+    assert abs(plane[3] / plane[2]) < 0.005                  # at the floor (z = 0) within 5 mm
