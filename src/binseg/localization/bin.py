@@ -551,8 +551,9 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
     """Bin interiors: basins at least `level` deep (below the height at which water poured into them
     would spill out, see _spill_heights) holding min_cells flat cells on their lowest plane (the
     floor), min_area, at most MAX_BELOW_SHARE of their cells below that floor, and measured wall on at
-    least MIN_WALL_SHARE of their border (the rest: the view's edge, unseen regions; half for cells
-    without data)."""
+    least MIN_WALL_SHARE of their border (the rest: the view's edge, unseen regions), the border taken
+    past the cells without data next to the basin, as far as the fill reaches (half for cells without
+    data beyond that)."""
     grid = image.grid
     pixel = grid.pixel_size
     rows, cols = grid.shape
