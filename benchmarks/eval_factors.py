@@ -24,7 +24,8 @@ FACTORS = ("sensor", "bin_style", "robot", "support", "num_neighbours")
 def _detection(folder: Path) -> str:
     import sys
 
-    sys.path.insert(0, str(Path(__file__).parent))
+    if str(Path(__file__).parent) not in sys.path:  # benchmarks/localization.py's judge, imported once
+        sys.path.insert(0, str(Path(__file__).parent))
     from localization import judge
 
     from binseg.io.layout import read_scan

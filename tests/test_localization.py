@@ -357,9 +357,8 @@ def test_a_floor_under_flat_parts_is_refit_at_its_own_level_not_the_bands_mean()
     plane, _ = _refit_floor(points, start, tolerance)
     assert abs(plane_height(plane, centre)[0]) < 0.004       # at the centre, within 4 mm of the true floor
     assert angle_between_deg(plane, truth) < 0.5
-    # The level alone: the mode of the heights, and sigma the spread under it (8 mm).
-    level, sigma = _floor_level(plane_height(truth, points), tolerance)
-    assert abs(level) < 0.004 and 0.006 < sigma < 0.011
+    # The level alone: the mode of the heights.
+    assert abs(_floor_level(plane_height(truth, points), tolerance)) < 0.004
 
 
 def test_a_floor_level_with_the_rim_sits_at_the_floors_mode():

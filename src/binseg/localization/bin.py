@@ -654,16 +654,16 @@ def _region_points(image: _HeightImage, region: np.ndarray) -> np.ndarray:
     return image.points[np.append(region.ravel(), False)[image.point_cell]]
 
 
-def _floor_level(height: np.ndarray, tolerance: float) -> tuple[float, float]:
-    """(level, sigma) of a floor among the heights (metres) of points near it: the densest height within
-    +-tolerance (a histogram smoothed over a fifth of the tolerance) and the spread of the points below it.
+def _floor_level(height: np.ndarray, tolerance: float) -> float:
+    """The level of a floor among the heights (metres) of points near it: the densest height within
+    +-tolerance (a histogram smoothed over a fifth of the tolerance).
     What lies near a floor is one-sided: parts lying on it, the fillet band where it curves up into the
     walls, a layer of part tops all stand above it, and only sensor noise reaches below. A mean or a median
     of the points within a band is pulled up by all of them (by a centimetre and more in a full bin seen by
-    a noisy sensor); the mode of the floor's own points and the spread of the points under it are not."""
+    a noisy sensor); the mode of the floor's own points is not."""
     height = height[np.abs(height) < 2 * tolerance]
     if len(height) < 10:
-        return (float(np.median(height)) if len(height) else 0.0), tolerance / 2.5
+        return float(np.median(height)) if len(height) else 0.0
     bin_width = tolerance / 20
     edges = np.arange(-2 * tolerance, 2 * tolerance + bin_width, bin_width)
     counts = ndimage.gaussian_filter1d(np.histogram(height, bins=edges)[0].astype(np.float64), 4.0, mode="constant")
@@ -676,9 +676,7 @@ def _floor_level(height: np.ndarray, tolerance: float) -> tuple[float, float]:
         curvature = left - 2 * middle + right
         if curvature < 0:
             level += float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5)) * bin_width
-    under = level - height[height < level]
-    sigma = float(1.4826 * np.median(under)) if len(under) >= 5 else tolerance / 2.5
-    return level, max(sigma, 1e-4)
+    return level
 
 
 def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tuple[np.ndarray, float]:
@@ -689,7 +687,7 @@ def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tup
     near = np.zeros(len(points), dtype=bool)
     for _ in range(3):
         height = plane_height(plane, points)
-        level, _ = _floor_level(height, tolerance)
+        level = _floor_level(height, tolerance)
         near = np.abs(height - level) < tolerance
         if near.sum() < 3:
             break
@@ -699,7 +697,7 @@ def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tup
             break
         plane = fitted
     height = plane_height(plane, points)
-    level, _ = _floor_level(height, tolerance)
+    level = _floor_level(height, tolerance)
     plane = np.append(plane[:3], plane[3] - level)
     residual = height[near] - level if near.sum() else np.zeros(1)
     return plane, float(np.sqrt(np.mean(residual ** 2)))
@@ -737,7 +735,7 @@ def _floor_along(region_points: np.ndarray, plane: np.ndarray, normal: np.ndarra
     if len(floor) < 3:
         return plane
     offset = -float(np.median(floor @ normal))
-    level, _ = _floor_level(floor @ normal + offset, tolerance)
+    level = _floor_level(floor @ normal + offset, tolerance)
     return np.append(normal, offset - level)
 
 
