@@ -133,12 +133,13 @@ def segment_timing(repeats: int, resolution: int = 548, reference=None) -> None:
     points = simulate_scene(workpiece="random", seed=SIM_SEED, resolution=resolution, scans_per_scene=1,
                             randomize=True)[0].points
     plain = Segmenter.load(None, roi=detect_bin(points).roi)
-    localized = Segmenter.load(None, localize=True)
-    for segmenter in (plain, localized):
+    localized = Segmenter.load(None, localize=True, track_bin=False)
+    tracked = Segmenter.load(None, localize=True)  # the default: the bin of the first scan, checked in each
+    for segmenter in (plain, localized, tracked):
         segmenter.segment(points)
-    times = {"plain": [], "localize": [], "detect_bin": [], "reference": []}
+    times = {"plain": [], "localize": [], "tracked": [], "detect_bin": [], "reference": []}
     for _ in range(repeats):
-        for name, segmenter in (("plain", plain), ("localize", localized)):
+        for name, segmenter in (("plain", plain), ("localize", localized), ("tracked", tracked)):
             start = time.perf_counter()
             segmenter.segment(points)
             times[name].append((time.perf_counter() - start) * 1e3)
@@ -152,8 +153,10 @@ def segment_timing(repeats: int, resolution: int = 548, reference=None) -> None:
     median = {k: float(np.median(v)) if v else float("nan") for k, v in times.items()}
     finite = int(np.isfinite(points).all(axis=-1).sum())
     print(f"Segmenter.segment on a {resolution} x {resolution} randomized scan ({finite:,d} points), median of "
-          f"{repeats}: --roi {median['plain']:.1f} ms, --localize {median['localize']:.1f} ms (adds "
-          f"{median['localize'] - median['plain']:.1f} ms); detect_bin alone {median['detect_bin']:.1f} ms"
+          f"{repeats}: --roi {median['plain']:.1f} ms, --localize --no-track {median['localize']:.1f} ms (adds "
+          f"{median['localize'] - median['plain']:.1f} ms), --localize with the bin tracked (default) "
+          f"{median['tracked']:.1f} ms (adds {median['tracked'] - median['plain']:.1f} ms); detect_bin alone "
+          f"{median['detect_bin']:.1f} ms"
           + (f" (reference {median['reference']:.1f} ms, {median['reference'] / median['detect_bin']:.2f}x)"
              if reference is not None else ""))
 

@@ -37,7 +37,7 @@ def main() -> None:
     from binseg.segment import Segmenter
 
     segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
-                               decision_margin=args.decision_margin)
+                               decision_margin=args.decision_margin, track_bin=False)  # a detection per scan
     scans = read_dataset_scans(args.data)
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
           f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}\n")

@@ -118,16 +118,19 @@ def main() -> None:
           f"{points.shape[0]}x{points.shape[1]}, {finite} valid points")
     results = {}
     for backend in ("torch", "onnx"):
-        segmenter = Segmenter.load(args.model, backend=backend)
-        results[backend] = time_segmenter(segmenter, points, args.repeats)
+        # The default tracks the bin (a detection in the first scan, a check in each later one); "detect" finds
+        # it afresh in every scan (track_bin=False), as a scan of a new cell or a moved bin costs.
+        for name, track in (("", True), (" detect", False)):
+            segmenter = Segmenter.load(args.model, backend=backend, track_bin=track)
+            results[backend + name] = time_segmenter(segmenter, points, args.repeats)
     info = segmenter.info
     print(f"model: {info.get('arch')} {info.get('hyper')} frame {segmenter.preprocess_config.frame_size}, "
           f"pixel size rule {segmenter.preprocess_config.pixel_size_rule} from "
           f"{segmenter.preprocess_config.pixel_size * 1e3:g} mm; median of {args.repeats} runs\n")
     stages = list(results["torch"])
-    print(f"{'stage (ms)':<16}" + "".join(f"{b:>10}" for b in results))
+    print(f"{'stage (ms)':<16}" + "".join(f"{b:>14}" for b in results))
     for stage in stages:
-        print(f"{stage:<16}" + "".join(f"{results[b][stage]:10.1f}" for b in results))
+        print(f"{stage:<16}" + "".join(f"{results[b].get(stage, float('nan')):14.1f}" for b in results))
     for backend, row in results.items():
         total = row["segment_total"]
         print(f"{backend}: whole pipeline {total:.1f} ms = {total / PAPER_MS:.2f}x the paper's 80 ms network-only "
@@ -140,11 +143,14 @@ def main() -> None:
         # A fixed cell measured once (`binseg cell`, here from this scan): no detection per scan.
         cell = Cell.from_detection(detect_bin(points))
         pair = {"new": Segmenter.load(args.model), "old": Segmenter.load(args.compare_model),
-                "new_cell": Segmenter.load(args.model, cell=cell)}
+                "new_cell": Segmenter.load(args.model, cell=cell),
+                "new_detect": Segmenter.load(args.model, track_bin=False)}
         medians = {name: time_segmenter(seg, points, args.repeats)["segment_total"] for name, seg in pair.items()}
         print(f"torch whole pipeline with a measured cell (--cell, no detection per scan): new "
               f"{medians['new_cell']:.1f} ms; new with a cell / old = {medians['new_cell'] / medians['old']:.2f}x")
-        print(f"torch whole pipeline: new {medians['new']:.1f} ms (localize {'on' if pair['new'].localize else 'off'})"
+        print(f"torch whole pipeline, the bin detected in every scan (--no-track): new {medians['new_detect']:.1f} ms; "
+              f"new detecting / old = {medians['new_detect'] / medians['old']:.2f}x")
+        print(f"torch whole pipeline: new {medians['new']:.1f} ms (localize {'on, bin tracked' if pair['new'].localize else 'off'})"
               f", old {args.compare_model} {medians['old']:.1f} ms (localize "
               f"{'on' if pair['old'].localize else 'off'}); new / old = {medians['new'] / medians['old']:.2f}x "
               f"(target: new <= 50 ms: {'met' if medians['new'] <= 50 else 'NOT met'})")

@@ -187,6 +187,8 @@ class Segmentation:
     view : what the grid covers: "whole view" (the robust extent of the points), "roi", "bin" (the region's
         roi), or the located bin's surroundings when the whole view did not fit the frame (binseg.segment).
     frame_logits : (2, s, s) float32 logits of the frame (binseg.evaluation.calibrate sweeps margins on them).
+    localization : how binseg.segment found the bin of this scan: "detected", "tracked" (the bin of an earlier
+        scan, verified in this one: binseg.localization.track), or None (not localized).
     """
 
     labels: np.ndarray
@@ -199,6 +201,7 @@ class Segmentation:
     region: object | None = None
     view: str = "whole view"
     frame_logits: np.ndarray | None = None
+    localization: str | None = None
 
     @property
     def num_workpiece(self) -> int:

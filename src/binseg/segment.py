@@ -8,8 +8,14 @@ The robot-cell API: load once, call many times on arrays, no file I/O.
 Every path from a cloud to labels (this API, `binseg segment`, `binseg evaluate`, `binseg demo`) runs
 binseg.pipeline.segment_cloud; a Segmenter only holds the model and its preprocessing.
 
-Thread safety: a Segmenter is read-only after load(); segment() allocates its own arrays, PyTorch inference
-in inference_mode and onnxruntime's InferenceSession.run are safe to call from several threads. Each call
+Bin tracking: a Segmenter that localizes keeps the last bin it detected and reuses it while a new scan still
+shows that bin's rim and wall tops where they were (binseg.localization.track: about 2 ms instead of a 30-50 ms
+detection); a moved, swapped or covered bin is detected again. `track_bin=False` (`segment --no-track`) detects
+in every scan; evaluation always does, so that each scan is judged on its own.
+
+Thread safety: apart from the tracked bin (behind a lock), a Segmenter is read-only after load(); segment()
+allocates its own arrays, PyTorch inference in inference_mode and onnxruntime's InferenceSession.run are safe to
+call from several threads. Each call
 already uses all cores, so threads add latency, not throughput: prefer one Segmenter per process.
 
 Threads: by default the network uses default_num_threads() (half the available cores, at least one): with
@@ -26,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -79,7 +86,10 @@ class Segmenter:
     """
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
-                 cell=None, localize: bool | None = False, decision_margin: float | None = None):
+                 cell=None, localize: bool | None = False, decision_margin: float | None = None,
+                 track_bin: bool = True):
+        from binseg.localization.track import BinTracker
+
         self._predict_logits = predict_logits
         self.preprocess_config = preprocess_config
         self.info = info
@@ -92,6 +102,8 @@ class Segmenter:
         self.decision_margin = _check_margin(
             info.get("decision_margin", info.get("meta", {}).get("decision_margin", 0.0))
             if decision_margin is None else decision_margin)
+        self.track_bin = bool(track_bin)
+        self._tracker, self._tracker_lock = BinTracker(), threading.Lock()
         from binseg.projection import warm_up
 
         warm_up()  # load the compiled projection kernels now (about 0.6 s, once a process), not in the first scan
@@ -103,7 +115,8 @@ class Segmenter:
     def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",
              num_threads: int | None = None, pixel_size_rule: str | None = None,
              roi: tuple[float, float, float, float] | None = None, cell=None,
-             localize: bool | None = None, decision_margin: float | None = None) -> "Segmenter":
+             localize: bool | None = None, decision_margin: float | None = None,
+             track_bin: bool = True) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
@@ -121,6 +134,8 @@ class Segmenter:
         decision_margin : a pixel is workpiece where its logit exceeds the background's by more than this
             (pipeline.logits_to_frame_mask). None (default): the model's calibrated margin (`binseg calibrate`),
             else 0 (argmax).
+        track_bin : when localizing, reuse the last detected bin while scans still show it where it was (the
+            module docstring); False detects the bin in every scan.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -146,15 +161,16 @@ class Segmenter:
 
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
                                    pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
-                                   decision_margin=decision_margin)
+                                   decision_margin=decision_margin, track_bin=track_bin)
         return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend, cell=cell,
-                   localize=localize, decision_margin=decision_margin)
+                   localize=localize, decision_margin=decision_margin, track_bin=track_bin)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "torch", num_threads: int | None = None,
                     pixel_size_rule: str | None = None,
                     roi: tuple[float, float, float, float] | None = None, cell=None,
-                    localize: bool | None = None, decision_margin: float | None = None) -> "Segmenter":
+                    localize: bool | None = None, decision_margin: float | None = None,
+                    track_bin: bool = True) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -179,15 +195,17 @@ class Segmenter:
                 with _torch_threads(num_threads):
                     return predict_logits(network, batch)
         return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend,
-                   cell=cell, localize=localize, decision_margin=decision_margin)
+                   cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin)
 
-    def segment(self, points, *, region=None) -> Segmentation:
+    def segment(self, points, *, region=None, track: bool | None = None) -> Segmentation:
         """Segment one cloud.
 
         points : (N, 3) or organized (H, W, 3) float array — metres, z up (bin floor low); NaN rows are
             missing points. Or a PointCloud.
         region : a bin interior for this scan only (a Cell or BinDetection); default: the Segmenter's cell,
             else a detection when the Segmenter localizes.
+        track : reuse the tracked bin for this scan if it still matches (None: the Segmenter's track_bin);
+            False detects afresh and leaves the tracked bin as it was.
         Returns a Segmentation whose labels are shaped like the input's leading dimensions ((N,) or (H, W)).
         """
         start = time.perf_counter()
@@ -197,11 +215,11 @@ class Segmenter:
             region = self.cell
         config = self.preprocess_config
         imposes_interior = self.localize and config.roi is None
-        located = _NOT_TRIED
+        located, localization = _NOT_TRIED, None
         # A model whose input is the height above the bin floor needs the floor even where the interior is not
         # imposed (--no-localize, a roi).
         if region is None and (imposes_interior or config.height_input == "floor"):
-            located = _located_bin(cloud)
+            located, localization = self._locate(cloud, self.track_bin if track is None else track)
             timings["localize"] = (time.perf_counter() - start) * 1e3
             if imposes_interior:
                 region = located
@@ -218,7 +236,20 @@ class Segmenter:
                 raise FrameFitError(_model_frame_message(error, config)) from None
             result = self._segment_wide_view(cloud, config, _located_bin(cloud) if located is _NOT_TRIED else located)
         timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
-        return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings)
+        return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
+                       localization=localization)
+
+    def _locate(self, cloud: PointCloud, track: bool):
+        """(the bin of this scan or None, "tracked" | "detected")."""
+        if not track:
+            return _located_bin(cloud), "detected"
+        with self._tracker_lock:
+            return self._tracker.locate(_as_organized(cloud))
+
+    def forget_bin(self) -> None:
+        """Drop the tracked bin (e.g. after changing the bin): the next scan detects it afresh."""
+        with self._tracker_lock:
+            self._tracker.reset()
 
     def _segment_wide_view(self, cloud: PointCloud, config: PreprocessConfig, located) -> Segmentation:
         """A view wider than the frame holds (a wide sensor far away): the located bin (a BinDetection, or
@@ -387,7 +418,8 @@ def _run_segment(args) -> int:
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads,
                                pixel_size_rule="auto" if args.pixel_size_auto else None,
                                roi=tuple(args.roi) if args.roi is not None else None,
-                               cell=args.cell, localize=args.localize, decision_margin=args.decision_margin)
+                               cell=args.cell, localize=args.localize, decision_margin=args.decision_margin,
+                               track_bin=args.track_bin)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
@@ -534,6 +566,9 @@ def register(subparsers) -> None:
     parser.add_argument("--cell", type=Path, default=None,
                         help="cell.json from `binseg cell`: the bin interior; points outside it are background")
     add_localize_arguments(parser)
+    parser.add_argument("--no-track", dest="track_bin", action="store_false",
+                        help="detect the bin afresh in every scan; by default a scan of the same cell reuses the bin "
+                             "found in an earlier one while it still shows that bin's rim where it was")
     add_decision_arguments(parser)
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     add_input_arguments(parser)

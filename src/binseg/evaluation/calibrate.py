@@ -48,7 +48,7 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     at margin m are then exactly eligible & (difference > m) (tests check this against Segmenter)."""
     from binseg.pipeline import frame_mask_to_region_labels
 
-    result = segmenter.segment(cloud)
+    result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
     prepared = result.prepared
     logits = result.frame_logits
     difference = (logits[WORKPIECE] - logits[1 - WORKPIECE]).astype(np.float32)

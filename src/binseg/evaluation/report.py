@@ -60,7 +60,7 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
         if scan.labels is None:
             raise InputError(f"scan {source.key} has no labels; evaluation needs ground truth for every scan")
         cloud = scan.to_cloud()
-        result = segmenter.segment(cloud)
+        result = segmenter.segment(cloud, track=False)  # each scan judged on its own detection
         prepared = result.prepared
         timings.append([result.timings_ms[k] / 1e3 for k in ("project", "fill", "frame", "network", "back_map")])
 

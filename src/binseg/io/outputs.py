@@ -45,7 +45,7 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
         "framing": result.prepared.framing.to_json(),
         "empty_fraction": result.prepared.summary()["empty_fraction"],
         "timings_ms": timings_ms,
-        "bin": None if result.region is None else _region_json(result.region),
+        "bin": None if result.region is None else _region_json(result.region, result.localization),
     }
     overlay = for_display(overlay_labels(result.prepared.filled, result.cell_mask))
     if result.region is not None:
@@ -62,12 +62,13 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
     }
 
 
-def _region_json(region) -> dict:
-    """The bin interior the labels were limited to, and where it came from (a cell file or a detection)."""
+def _region_json(region, localization: str | None = None) -> dict:
+    """The bin interior the labels were limited to, and where it came from: a cell file, a detection in this
+    scan, or a detection of an earlier scan that this one was checked against ("tracked")."""
     from binseg.localization import Cell
 
     record = region.to_json()
-    record["source"] = "cell" if isinstance(region, Cell) else "detection"
+    record["source"] = "cell" if isinstance(region, Cell) else "tracked" if localization == "tracked" else "detection"
     return record
 
 
