@@ -45,7 +45,7 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser, defaults: dict | N
     """defaults : {name: PreprocessConfig} whose values each flag's help lists, the first named "default" being
     the one that applies when the flag is left out (None: {"default": PreprocessConfig()})."""
     from binseg.config import PreprocessConfig
-    from binseg.framing import HEIGHT_INPUTS
+    from binseg.framing import HEIGHT_INPUTS, INPUT_CHANNELS
 
     defaults = defaults or {"default": PreprocessConfig()}
 
@@ -70,6 +70,11 @@ def add_preprocess_arguments(parser: argparse.ArgumentParser, defaults: dict | N
                        help="network input: standardized heights (the paper), or metric heights above the median "
                             "(relative), the dominant horizontal plane (support) or the located bin floor (floor) "
                             f"({shown(lambda c: c.height_input)})")
+    group.add_argument("--input-channels", choices=[",".join(option) for option in INPUT_CHANNELS], default=None,
+                       metavar="height|height,slope",
+                       help="network input channels: the encoded heights (height), or the heights and their local "
+                            "slope in metres per metre (height,slope) "
+                            f"({shown(lambda c: ','.join(c.input_channels))})")
     add_roi_argument(group)
 
 
@@ -95,6 +100,8 @@ def preprocess_config_from_args(args, base=None):
         changes["fill_kernel"] = args.fill_kernel
     if getattr(args, "height_input", None) is not None:
         changes["height_input"] = args.height_input
+    if getattr(args, "input_channels", None) is not None:
+        changes["input_channels"] = tuple(args.input_channels.split(","))
     if args.roi is not None:
         changes["roi"] = tuple(args.roi)
     return replace(config, **changes) if changes else config

@@ -31,6 +31,9 @@ class PreprocessConfig:
         paper's; "relative", "support" and "floor": metric heights, see binseg.framing.encode_heights).
     standardize_over : "grid" (the statistics of the grid pixels; padding set to 0) or "frame" (the paper:
         the whole zero-padded frame, padding included as height 0; `binseg train --recipe paper`).
+    input_channels : the network's input channels, one of framing.INPUT_CHANNELS: ("height",) (the encoded
+        heights) or ("height", "slope") (and their local slope, framing.slope_channel); the model takes
+        len(input_channels) channels. A record without it (every model before issue 10) is ("height",).
     """
 
     pixel_size: float = DEFAULT_PIXEL_SIZE
@@ -41,9 +44,10 @@ class PreprocessConfig:
     height_input: str = "standardized"
     spike_height: float | None = 0.05
     standardize_over: str = "grid"
+    input_channels: tuple[str, ...] = ("height",)
 
     def __post_init__(self) -> None:
-        from binseg.framing import HEIGHT_INPUTS
+        from binseg.framing import HEIGHT_INPUTS, check_input_channels
 
         if self.height_input not in HEIGHT_INPUTS:
             raise InputError(f"height input must be one of {', '.join(HEIGHT_INPUTS)}, got {self.height_input!r}")
@@ -60,9 +64,17 @@ class PreprocessConfig:
                              f"{self.standardize_over!r}")
         if self.roi is not None:
             object.__setattr__(self, "roi", tuple(float(v) for v in self.roi))
+        object.__setattr__(self, "input_channels", check_input_channels(self.input_channels))
 
     def to_json(self) -> dict:
-        return asdict(self)
+        record = asdict(self)
+        # The default is left out, so that every record written before the field existed (checkpoints, frame
+        # cache keys, experiment plans) reads the same; from_json restores it.
+        if record["input_channels"] == ("height",):
+            del record["input_channels"]
+        else:
+            record["input_channels"] = list(record["input_channels"])
+        return record
 
     @classmethod
     def from_json(cls, record: dict) -> "PreprocessConfig":

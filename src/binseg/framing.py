@@ -139,3 +139,81 @@ def support_plane(frame: np.ndarray, is_grid: np.ndarray, *, pixel_size: float, 
         return None
     a, b, c, d = planes[0][0]
     return -a / c, -b / c, -d / c
+
+
+#: The network's input channels (PreprocessConfig.input_channels): the encoded heights alone (every model
+#: before issue 10), or with the local slope beside them (slope_channel).
+INPUT_CHANNELS = (("height",), ("height", "slope"))
+
+#: Where the slope channel saturates, metres per metre (tan 71.6 deg): across a wall or a part's edge the finite
+#: difference only says "steep", whatever the step's height, so all steps read the same.
+SLOPE_CLIP = 3.0
+
+
+def check_input_channels(channels) -> tuple[str, ...]:
+    """("height",) or ("height", "slope") from a tuple, a list or a comma-separated text; InputError otherwise."""
+    if isinstance(channels, str):
+        channels = [name.strip() for name in channels.split(",")]
+    if not isinstance(channels, (tuple, list)) or not all(isinstance(name, str) for name in channels):
+        raise InputError(f"input channels must be a list of channel names, got {channels!r}")
+    channels = tuple(channels)
+    if channels not in INPUT_CHANNELS:
+        choices = " or ".join(",".join(option) for option in INPUT_CHANNELS)
+        raise InputError(f"input channels must be {choices}, got {','.join(channels) or 'none'}")
+    return channels
+
+
+def _grid_derivative(values: np.ndarray, is_grid: np.ndarray, axis: int) -> np.ndarray:
+    """d values / d index along axis from grid neighbours only: the central difference where both neighbours
+    are grid pixels, the one-sided difference where one is, 0 where neither is (padding never enters)."""
+    values, is_grid = np.moveaxis(values, axis, 0), np.moveaxis(is_grid, axis, 0)
+    step = np.zeros_like(values)  # step[i] = values[i + 1] - values[i], where both are grid pixels
+    step[:-1] = np.where(is_grid[1:] & is_grid[:-1], values[1:] - values[:-1], 0)
+    has_step = np.zeros_like(is_grid)
+    has_step[:-1] = is_grid[1:] & is_grid[:-1]
+    after, before = step, np.zeros_like(step)
+    before[1:] = step[:-1]
+    has_after, has_before = has_step, np.zeros_like(has_step)
+    has_before[1:] = has_step[:-1]
+    count = has_after.astype(np.float32) + has_before
+    derivative = np.divide(after + before, count, out=np.zeros_like(values), where=count > 0)
+    return np.moveaxis(derivative, 0, axis)
+
+
+def slope_channel(encoded: np.ndarray, is_grid: np.ndarray, *, metres_per_unit: float,
+                  pixel_size: float) -> np.ndarray:
+    """(s, s) encoded heights -> (s, s) float32 local slope |grad h|, metres per metre (tan of the slope angle),
+    clipped to [0, SLOPE_CLIP]; 0 on padding.
+
+    The gradient is that of the encoded heights, so it is measured against the base the encoding subtracted
+    ("support", "floor": a plane, so a tilted bin floor reads 0). Central differences (numpy.gradient's, edge
+    order 1) between grid pixels; at the grid's edge one-sided, so the step to the padding never shows.
+    Its magnitude is the same under flips and quarter turns of the frame.
+    encoded : (s, s) float32, in units of metres_per_unit (encode_heights' reference["scale_m"]: HEIGHT_UNIT_M
+        for the metric inputs, the scan's standard deviation for "standardized"). is_grid : (s, s) bool.
+    pixel_size : metres per pixel.
+
+    >>> ramp = np.tile(np.arange(4, dtype=np.float32), (3, 1))  # 1 unit per pixel along the columns
+    >>> slope_channel(ramp, np.ones((3, 4), bool), metres_per_unit=0.1, pixel_size=0.2).tolist()[0]
+    [0.5, 0.5, 0.5, 0.5]
+    """
+    if encoded.shape != is_grid.shape:
+        raise InputError(f"frame shape {encoded.shape} does not match mask shape {is_grid.shape}")
+    if not (metres_per_unit > 0 and pixel_size > 0):
+        raise InputError(f"metres per unit and pixel size must be positive, got {metres_per_unit} and {pixel_size}")
+    encoded = np.asarray(encoded, np.float32)
+    d_row, d_col = (_grid_derivative(encoded, is_grid, axis) for axis in (0, 1))
+    slope = np.hypot(d_row, d_col) * np.float32(metres_per_unit / pixel_size)
+    return np.where(is_grid, np.minimum(slope, np.float32(SLOPE_CLIP)), 0).astype(np.float32)
+
+
+def frame_channels(encoded: np.ndarray, is_grid: np.ndarray, channels: tuple[str, ...] = ("height",), *,
+                   metres_per_unit: float, pixel_size: float) -> np.ndarray:
+    """(s, s) encoded heights -> (C, s, s) float32 network input, C = len(channels): the heights, then the slope
+    (slope_channel) when asked. Training (after its augmentation) and inference both build the input here.
+    ("height",) computes nothing: the heights themselves, as a (1, s, s) view."""
+    if tuple(channels) == ("height",):
+        return encoded[None]
+    check_input_channels(channels)
+    return np.stack([encoded, slope_channel(encoded, is_grid, metres_per_unit=metres_per_unit,
+                                            pixel_size=pixel_size)])

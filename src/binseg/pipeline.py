@@ -17,7 +17,7 @@ import numpy as np
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.filling import fill_holes, remove_spikes
-from binseg.framing import encode_heights, fit_frame
+from binseg.framing import encode_heights, fit_frame, frame_channels
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
 
@@ -32,6 +32,8 @@ class Preprocessed:
     network_input : (s, s) float32 encoded frame (standardized, or metric heights: config.height_input);
         padding = 0.
     is_grid : (s, s) bool, False on padding (ignored by the loss).
+    network_channels : (C, s, s) float32, what the network is given (config.input_channels): network_input,
+        then its local slope (framing.slope_channel) when asked; None only for a Preprocessed built by hand.
     cell_labels : (rows, cols) uint8 labels of the cells (winner's label, filled by vote) when the cloud
         had labels, else None. frame_labels : the same in the frame, IGNORE on padding.
     """
@@ -47,6 +49,7 @@ class Preprocessed:
     timings_ms: dict = field(default_factory=dict)
     #: True when the statistics covered the whole padded frame (PreprocessConfig.standardize_over "frame").
     is_padding_standardized: bool = False
+    network_channels: np.ndarray | None = None
 
     @property
     def padding_value(self) -> float:
@@ -116,12 +119,14 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig(),
                                               include_padding=is_padding_standardized, floor=floor)
     if floor is not None:
         reference["floor_plane"] = [float(v) for v in floor_plane]
+    channels = frame_channels(network_input, is_grid, config.input_channels, metres_per_unit=reference["scale_m"],
+                              pixel_size=grid.pixel_size)
     frame_labels = None if cell_labels is None else framing.to_frame(cell_labels, fill_value=IGNORE)
     timings["frame"] = (time.perf_counter() - start) * 1e3
     return Preprocessed(depth_map=depth_map, filled=filled, framing=framing, network_input=network_input,
                         is_grid=is_grid, height_reference=reference, cell_labels=cell_labels,
                         frame_labels=frame_labels, timings_ms=timings,
-                        is_padding_standardized=is_padding_standardized)
+                        is_padding_standardized=is_padding_standardized, network_channels=channels)
 
 
 def floor_heights(grid, floor_plane) -> np.ndarray:
@@ -210,7 +215,7 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
                   decision_margin: float = 0.0) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
-    predict_logits : (B, 1, s, s) float32 standardized frames -> (B, 2, s, s) logits (a torch model through
+    predict_logits : (B, C, s, s) float32 network inputs -> (B, 2, s, s) logits (a torch model through
         binseg.network.predict.predict_logits, or an onnxruntime session); binseg.segment.Segmenter holds one.
     config : the model's preprocessing (PreprocessConfig saved in its checkpoint).
     region : a bin interior (anything with .roi and .interior_mask(points), e.g. binseg.localization's Cell or
@@ -228,7 +233,7 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         floor_plane = getattr(region, "floor_plane", None)
     prepared = preprocess(cloud, config, floor_plane=floor_plane)
     start = time.perf_counter()
-    logits = np.asarray(predict_logits(prepared.network_input[None, None]))
+    logits = np.asarray(predict_logits(prepared.network_channels[None]))
     size = config.frame_size
     if logits.shape != (1, 2, size, size):
         raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")

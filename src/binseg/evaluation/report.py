@@ -52,7 +52,8 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
     config = segmenter.preprocess_config
     sources = list_scan_sources([Path(d) for d in data])
     size = config.frame_size
-    segmenter._predict_logits(np.zeros((1, 1, size, size), np.float32))  # warm-up, kept out of the timings
+    channels = len(config.input_channels)
+    segmenter._predict_logits(np.zeros((1, channels, size, size), np.float32))  # warm-up, kept out of the timings
     pixel_total, point_total = np.zeros((2, 2), np.int64), np.zeros((2, 2), np.int64)
     per_scan, worst, timings = [], [], []
     for order, source in enumerate(tqdm(sources, desc="evaluating", unit="scan", disable=not progress)):

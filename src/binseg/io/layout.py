@@ -45,7 +45,8 @@ SPLITS_FOLDER = "splits"
 EMPTY_BINS_FOLDER = "empty_bins"
 
 #: What `binseg project` writes into its --out folder.
-PROJECT_FILES = {"depth": "depth.png", "preview": "preview.png", "frame": "frame.npy", "summary": "projection.json"}
+PROJECT_FILES = {"depth": "depth.png", "preview": "preview.png", "frame": "frame.npy", "summary": "projection.json",
+                 "slope": "slope.npy"}  # slope.npy only with --input-channels height,slope
 #: What `binseg segment` writes per scan (and `binseg demo` into its folder, with DEMO_TRUTH_FILE).
 SEGMENT_FILES = {"workpiece": "workpiece.ply", "background": "background.ply", "labels": "labels.npy",
                  "mask": "mask.png", "overlay": "overlay.png", "report": "report.json"}

@@ -15,7 +15,7 @@ from binseg import __version__
 from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.io.atomic import atomic_write_bytes
-from binseg.network.build import MODELS, create_model, resolve_hyper, state_shapes
+from binseg.network.build import INPUT_LAYERS, MODELS, create_model, input_channels_of, resolve_hyper, state_shapes
 from binseg.network.torchfile import load_plain_torch_file
 from binseg.types import CLASS_NAMES
 
@@ -41,6 +41,9 @@ def checkpoint_record(model: nn.Module, *, arch: str, hyper: dict, preprocess: P
     """The plain dict stored on disk (weights as CPU tensors)."""
     if not isinstance(preprocess, PreprocessConfig):
         raise TypeError(f"preprocess must be a PreprocessConfig, got {type(preprocess).__name__}")
+    if input_channels_of(model) != len(preprocess.input_channels):
+        raise InputError(f"the model takes {input_channels_of(model)} input channels, but preprocess names "
+                         f"{len(preprocess.input_channels)} ({','.join(preprocess.input_channels)})")
     return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "binseg_version": __version__,
             "arch": arch, "hyper": resolve_hyper(arch, **hyper), "preprocess": preprocess.to_json(),
             "class_names": list(class_names), "meta": dict(meta or {}),
@@ -89,24 +92,30 @@ def load_checkpoint(path: Path, *, arch: str | None = None) -> LoadedModel:
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise InputError(f"model {path} must hold a state_dict of tensors; pass the best.pt written by "
                          "`binseg train`")
+    preprocess = _read_preprocess(path, record.get("preprocess"))
+    in_channels = len(preprocess.input_channels)
     try:
         # The file's own shapes must be the shapes its hyperparameters build, checked on torch's meta device
         # before anything is allocated: a 5 KB file may not claim a network of gigabytes.
-        expected = state_shapes(stored_arch, **hyper)
+        expected = state_shapes(stored_arch, in_channels=in_channels, **hyper)
     except InputError as error:
         raise InputError(f"model {path}: {error}") from None
     found = {name: tuple(tensor.shape) for name, tensor in state.items()}
+    got, want = found.get(INPUT_LAYERS[stored_arch]), expected[INPUT_LAYERS[stored_arch]]
+    if got is not None and len(got) == len(want) and got[1] != want[1] and got[:1] + got[2:] == want[:1] + want[2:]:
+        raise InputError(f"model {path} has a first layer for {got[1]} input channels, but its "
+                         f"preprocessing names {in_channels} ({','.join(preprocess.input_channels)}); the file is "
+                         "damaged or was edited")
     if found != expected:
         raise InputError(f"model {path} claims arch {stored_arch!r} with hyperparameters {hyper} but its weights "
                          f"belong to another architecture or size ({_first_difference(found, expected)})")
-    preprocess = _read_preprocess(path, record.get("preprocess"))
     class_names, meta = record.get("class_names", CLASS_NAMES), record.get("meta", {})
     if not isinstance(class_names, (list, tuple)) or len(class_names) != 2 or not all(
             isinstance(name, str) for name in class_names):
         raise InputError(f"model {path} must name its 2 classes, got {class_names!r:.80}")
     if not isinstance(meta, dict):
         raise InputError(f"model {path} must record its meta data as a dict, got {type(meta).__name__}")
-    model = create_model(stored_arch, **hyper)
+    model = create_model(stored_arch, in_channels=in_channels, **hyper)
     model.load_state_dict(state, strict=True)
     model.eval()
     return LoadedModel(model=model, arch=stored_arch, hyper=resolve_hyper(stored_arch, **hyper),

@@ -1,5 +1,5 @@
 """ONNX export of a loaded checkpoint, and an onnxruntime runner with the same outputs as predict_logits:
-(B, 1, s, s) float32 standardized frames -> (B, 2, s, s) float32 logits. The preprocessing config travels in
+(B, C, s, s) float32 network inputs -> (B, 2, s, s) float32 logits (C = len(PreprocessConfig.input_channels)). The preprocessing config travels in
 the ONNX metadata (key "binseg"), so a runtime without torch still knows how to build the input."""
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
                          "export a fully convolutional model (unet or fcn8s)")
     frame_size = check_frame_size(frame_size or loaded.preprocess.frame_size)
     model = loaded.model.eval()
-    example = torch.zeros((1, 1, frame_size, frame_size), dtype=torch.float32)
+    example = torch.zeros((1, len(loaded.preprocess.input_channels), frame_size, frame_size), dtype=torch.float32)
     with tempfile.TemporaryDirectory() as folder:
         temp = os.path.join(folder, "model.onnx")
         # dynamo=False: the TorchScript exporter needs no onnxscript, which is not in this environment.
@@ -70,6 +70,8 @@ class OnnxModel:
                              "ONNX file written by `binseg export`, or the .pt checkpoint with --backend torch") from None
         self.path = path
         self.info = _read_metadata(path, self.session.get_modelmeta().custom_metadata_map.get("binseg"))
+        channels = self.session.get_inputs()[0].shape[1]
+        self.in_channels = channels if isinstance(channels, int) else 1
 
     @property
     def preprocess(self):
@@ -90,12 +92,13 @@ class OnnxModel:
                              "again with `binseg export`") from None
 
     def predict_logits(self, batch) -> np.ndarray:
-        """(B, 1, s, s) or (s, s) float32 -> (B, 2, s, s) or (2, s, s) float32 logits."""
+        """(B, C, s, s) or, for C = 1, (s, s) float32 -> (B, 2, s, s) or (2, s, s) float32 logits."""
         array = np.asarray(batch, dtype=np.float32)
-        single = array.ndim == 2
+        single = array.ndim == 2 and self.in_channels == 1
         array = array[None, None] if single else array
-        if array.ndim != 4 or array.shape[1] != 1:
-            raise InputError(f"network input must have shape (B, 1, s, s) or (s, s), got {array.shape}")
+        if array.ndim != 4 or array.shape[1] != self.in_channels:
+            shapes = "(B, 1, s, s) or (s, s)" if self.in_channels == 1 else f"(B, {self.in_channels}, s, s)"
+            raise InputError(f"network input must have shape {shapes}, got {array.shape}")
         (logits,) = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(array)})
         return logits[0] if single else logits
 

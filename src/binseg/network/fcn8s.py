@@ -1,5 +1,5 @@
-"""The paper's network (Section IV-D): FCN-8s on a VGG16 encoder, one input channel (standardized height),
-two classes. (B, 1, s, s) float32 -> (B, 2, s, s) logits, s a multiple of 32.
+"""The paper's network (Section IV-D): FCN-8s on a VGG16 encoder, one input channel (standardized height; or
+two: heights and slope), two classes. (B, C, s, s) float32 -> (B, 2, s, s) logits, s a multiple of 32.
 
 Encoder parameter names equal torchvision's ``vgg16`` (``features.<index>.weight``), so its ImageNet weights
 load from a local file with :func:`load_vgg16_backbone`; fc6/fc7 are the classifier's first two layers
@@ -98,16 +98,19 @@ class FCN8s(nn.Module):
         return self.upscore8(fused3)
 
 
-def build_fcn8s(*, fc_channels: int = 4096, dropout: float = 0.5, base_channels: int = 64) -> FCN8s:
-    """The registry's builder: one input channel, two classes."""
-    return FCN8s(in_channels=1, num_classes=2, fc_channels=fc_channels, dropout=dropout, base_channels=base_channels)
+def build_fcn8s(*, fc_channels: int = 4096, dropout: float = 0.5, base_channels: int = 64,
+                in_channels: int = 1) -> FCN8s:
+    """The registry's builder: in_channels input channels (PreprocessConfig.input_channels), two classes."""
+    return FCN8s(in_channels=in_channels, num_classes=2, fc_channels=fc_channels, dropout=dropout,
+                 base_channels=base_channels)
 
 
 def load_vgg16_backbone(model: FCN8s, path: Path) -> list[str]:
     """Copy torchvision ``vgg16`` ImageNet weights from a local ``.pth`` file into the encoder.
 
     The three RGB filters of conv1_1 are summed into one (a grey image through the RGB filters gives the
-    same response as the summed filter on that grey image). classifier.0 / classifier.3 become fc6 / fc7
+    same response as the summed filter on that grey image), the height channel's; a slope channel's filters
+    start at zero (as build.widen_input). classifier.0 / classifier.3 become fc6 / fc7
     when fc_channels is 4096. Nothing is downloaded. Returns the names of the parameters that were set.
     """
     path = Path(path)
@@ -126,6 +129,8 @@ def load_vgg16_backbone(model: FCN8s, path: Path) -> list[str]:
         if name.startswith("features.") and name in own:
             if name == "features.0.weight" and value.shape[1] != own[name].shape[1]:
                 value = value.sum(dim=1, keepdim=True)
+                extra = own[name].shape[1] - 1
+                value = torch.cat([value, value.new_zeros((value.shape[0], extra, *value.shape[2:]))], dim=1)
             updates[name] = value
     for source, target in (("classifier.0", "fc6"), ("classifier.3", "fc7")):
         weight = state.get(f"{source}.weight")

@@ -74,5 +74,9 @@ def extract_patches(frames: torch.Tensor, batch_index: torch.Tensor, rows: torch
     return padded[batch_index[:, None, None], 0, row_index, col_index][:, None]
 
 
-def build_pcnn(*, patch_size: int = 17, channels: int = 16) -> PatchCNN:
+def build_pcnn(*, patch_size: int = 17, channels: int = 16, in_channels: int = 1) -> PatchCNN:
+    if in_channels != 1:
+        # Its patches are cut from channel 0 (extract_patches, sweep_logits): the baseline sees heights only.
+        raise InputError(f"arch 'pcnn' (the patch-wise baseline) takes the height channel only, got {in_channels} "
+                         "input channels; train unet or fcn8s with --input-channels height,slope")
     return PatchCNN(patch_size=patch_size, channels=channels)

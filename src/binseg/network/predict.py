@@ -1,4 +1,5 @@
-"""Stage 3 inference: standardized frames -> logits -> workpiece mask. Works for every registered model
+"""Stage 3 inference: network inputs (the encoded heights, and the slope if the model takes it) -> logits ->
+workpiece mask. Works for every registered model
 (the patch-wise baseline is swept over every pixel)."""
 
 from __future__ import annotations
@@ -8,23 +9,25 @@ import torch
 from torch import nn
 
 from binseg._checks import InputError, NetworkMemoryError
+from binseg.network.build import input_channels_of
 from binseg.pipeline import logits_to_frame_mask
 from binseg.types import BACKGROUND, WORKPIECE
 
 
-def _as_batch(batch) -> tuple[torch.Tensor, bool]:
-    """(B, 1, s, s) or (s, s) numpy/tensor -> ((B, 1, s, s) float32 tensor, was_single_frame)."""
+def _as_batch(batch, in_channels: int = 1) -> tuple[torch.Tensor, bool]:
+    """(B, C, s, s) or, for C = 1, (s, s) numpy/tensor -> ((B, C, s, s) float32 tensor, was_single_frame)."""
     tensor = torch.as_tensor(np.asarray(batch, dtype=np.float32) if not torch.is_tensor(batch) else batch)
-    single = tensor.ndim == 2
+    single = tensor.ndim == 2 and in_channels == 1
     if single:
         tensor = tensor[None, None]
-    if tensor.ndim != 4 or tensor.shape[1] != 1:
-        raise InputError(f"network input must have shape (B, 1, s, s) or (s, s), got {tuple(tensor.shape)}")
+    if tensor.ndim != 4 or tensor.shape[1] != in_channels:
+        shapes = "(B, 1, s, s) or (s, s)" if in_channels == 1 else f"(B, {in_channels}, s, s)"
+        raise InputError(f"network input must have shape {shapes}, got {tuple(tensor.shape)}")
     return tensor.float(), single
 
 
 def run_model(model: nn.Module, batch: torch.Tensor) -> torch.Tensor:
-    """(B, 1, s, s) tensor -> (B, 2, s, s) logits tensor, with the model's own gradient mode."""
+    """(B, C, s, s) tensor -> (B, 2, s, s) logits tensor, with the model's own gradient mode."""
     if getattr(model, "is_patchwise", False):
         return model.sweep_logits(batch)
     return model(batch)
@@ -34,10 +37,11 @@ def predict_logits(model: nn.Module, batch) -> np.ndarray:
     """Class logits of each frame pixel.
 
     model : a registered network (put in eval mode here).
-    batch : (B, 1, s, s) float32 standardized frames (numpy or tensor), or one (s, s) frame.
+    batch : (B, C, s, s) float32 network inputs (numpy or tensor; C the model's input channels,
+        len(PreprocessConfig.input_channels)), or one (s, s) frame of a one-channel model.
     Returns (B, 2, s, s) float32 numpy logits (background, workpiece), or (2, s, s) for one frame.
     """
-    tensor, single = _as_batch(batch)
+    tensor, single = _as_batch(batch, input_channels_of(model))
     model.eval()
     device = next(model.parameters()).device
     try:
@@ -65,5 +69,5 @@ def logits_to_mask(logits: np.ndarray, *, threshold: float = 0.5) -> np.ndarray:
 
 
 def predict_mask(model: nn.Module, batch, *, threshold: float = 0.5) -> np.ndarray:
-    """(B, 1, s, s) or (s, s) standardized frames -> (B, s, s) or (s, s) bool workpiece mask."""
+    """(B, C, s, s) or (s, s) network inputs -> (B, s, s) or (s, s) bool workpiece mask."""
     return logits_to_mask(predict_logits(model, batch), threshold=threshold)

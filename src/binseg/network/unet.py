@@ -1,5 +1,5 @@
-"""The real-time default network for the CPU: a compact U-Net. (B, 1, s, s) float32 -> (B, 2, s, s)
-logits, s a multiple of 2**levels.
+"""The real-time default network for the CPU: a compact U-Net. (B, C, s, s) float32 -> (B, 2, s, s)
+logits, s a multiple of 2**levels, C the input channels (1: the heights; 2: heights and slope).
 
 Each level is two 3x3 conv + BatchNorm + ReLU blocks (optionally depthwise separable); the decoder
 upsamples by nearest neighbour and concatenates the skip. The first block can run at half resolution
@@ -32,13 +32,15 @@ class UNet(nn.Module):
     levels : number of resolution levels (levels - 1 poolings).
     separable : depthwise separable 3x3 convolutions (fewer multiply-adds; faster only at wide levels).
     stem_stride : 1, or 2 to run the network at half the frame resolution (a strided first conv).
+    in_channels : C of the input (PreprocessConfig.input_channels).
     """
 
-    def __init__(self, base_channels: int = 16, levels: int = 4, separable: bool = False, stem_stride: int = 1):
+    def __init__(self, base_channels: int = 16, levels: int = 4, separable: bool = False, stem_stride: int = 1,
+                 in_channels: int = 1):
         super().__init__()
         channels = [base_channels * 2 ** i for i in range(levels)]
         self.stem_stride = stem_stride
-        self.stem = nn.Sequential(nn.Conv2d(1, channels[0], 3, stride=stem_stride, padding=1, bias=False),
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, channels[0], 3, stride=stem_stride, padding=1, bias=False),
                                   nn.BatchNorm2d(channels[0]), nn.ReLU(inplace=True))
         self.down = nn.ModuleList()
         previous = channels[0]
@@ -67,5 +69,7 @@ class UNet(nn.Module):
         return logits
 
 
-def build_unet(*, base_channels: int = 16, levels: int = 4, separable: bool = False, stem_stride: int = 1) -> UNet:
-    return UNet(base_channels=base_channels, levels=levels, separable=separable, stem_stride=stem_stride)
+def build_unet(*, base_channels: int = 16, levels: int = 4, separable: bool = False, stem_stride: int = 1,
+               in_channels: int = 1) -> UNet:
+    return UNet(base_channels=base_channels, levels=levels, separable=separable, stem_stride=stem_stride,
+                in_channels=in_channels)

@@ -37,6 +37,8 @@ def write_projection_outputs(out: Path, prepared, *, extra: dict | None = None) 
     write_png(out / PROJECT_FILES["depth"], counts)
     write_png(out / PROJECT_FILES["preview"], preview)
     atomic_write_npy(out / PROJECT_FILES["frame"], prepared.network_input)
+    if prepared.network_channels is not None and len(prepared.network_channels) > 1:
+        atomic_write_npy(out / PROJECT_FILES["slope"], prepared.network_channels[1])
     atomic_write_json(out / PROJECT_FILES["summary"], summary)
     return summary
 

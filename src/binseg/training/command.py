@@ -51,7 +51,8 @@ def _run_export(args) -> int:
     from binseg.network.predict import predict_logits
 
     size = args.frame_size or loaded.preprocess.frame_size
-    check = np.random.default_rng(0).normal(size=(1, 1, size, size)).astype(np.float32)
+    channels = len(loaded.preprocess.input_channels)
+    check = np.random.default_rng(0).normal(size=(1, channels, size, size)).astype(np.float32)
     difference = float(np.abs(OnnxModel(path).predict_logits(check) - predict_logits(loaded.model, check)).max())
     print(f"exported {loaded.arch} ({size}x{size} frames, dynamic batch) -> {path}; "
           f"max |onnxruntime - torch| = {difference:.2e}")

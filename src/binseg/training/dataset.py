@@ -137,23 +137,33 @@ def default_cache_dir() -> Path:
 
 
 def cache_key(source: ScanSource, config: PreprocessConfig) -> str:
-    record = json.dumps({"version": CACHE_VERSION, "scan": source.identity, "preprocess": config.to_json()},
+    # The cached frame is the height channel; the slope is computed per sample after augmentation, so both
+    # arms of a with/without-slope comparison share one cache.
+    preprocess = config.to_json()
+    preprocess.pop("input_channels", None)
+    record = json.dumps({"version": CACHE_VERSION, "scan": source.identity, "preprocess": preprocess},
                         sort_keys=True)
     return hashlib.sha256(record.encode()).hexdigest()[:32]
 
 
 def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path) -> Path:
     """The cached npz (frame (s, s) float32, labels (s, s) uint8, is_grid (s, s) bool, padding_value () float32:
-    the frame's value on padding) of one scan."""
+    the frame's value on padding; pixel_size and scale_m () float64: the grid's metres per pixel and the frame's
+    metres per unit, which the slope channel needs) of one scan."""
     from binseg.pipeline import preprocess
 
     path = Path(cache_dir) / f"{cache_key(source, config)}.npz"
     if path.is_file():
-        if _is_valid_frame_file(path, config.frame_size):
+        validity = _frame_file_validity(path, config.frame_size)
+        if validity == "valid" or (validity == "without scales" and config.input_channels == ("height",)):
             return path
-        # A torn or foreign cache entry (disk full, another tool, a bit flip) is rebuilt, never trusted:
-        # the cache must not turn one bad write into a failure of every later run.
-        log.warning("frame cache entry %s is damaged; rebuilding it from %s", path, source.key)
+        if validity == "without scales":
+            # Written before the slope channel existed: the frame is right, but its pixel size is not stored.
+            log.info("frame cache entry %s lacks the pixel size the slope channel needs; rebuilding it", path)
+        else:
+            # A torn or foreign cache entry (disk full, another tool, a bit flip) is rebuilt, never trusted:
+            # the cache must not turn one bad write into a failure of every later run.
+            log.warning("frame cache entry %s is damaged; rebuilding it from %s", path, source.key)
         path.unlink(missing_ok=True)
     scan = source.read()
     if scan.labels is None:
@@ -170,7 +180,9 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
-                     is_grid=prepared.is_grid, padding_value=np.float32(prepared.padding_value))
+                     is_grid=prepared.is_grid, padding_value=np.float32(prepared.padding_value),
+                     pixel_size=np.float64(prepared.depth_map.grid.pixel_size),
+                     scale_m=np.float64(prepared.height_reference["scale_m"]))
     return path
 
 
@@ -183,19 +195,28 @@ def located_floor(scan) -> np.ndarray | None:
     return None if detection is None else detection.floor_plane
 
 
-def _is_valid_frame_file(path: Path, frame_size: int) -> bool:
-    """Whether a cache entry holds whole frame / labels / is_grid arrays of the configured frame size (it is
-    read fully, so the zip's CRC checks every byte)."""
+#: The arrays of a frame cache entry and their dtypes; _SCALES joined them with the slope channel (entries
+#: written before lack them and serve the height channel alone).
+_FRAME_ARRAYS = {"frame": np.float32, "labels": np.uint8, "is_grid": np.bool_, "padding_value": np.float32}
+_SCALES = {"pixel_size": np.float64, "scale_m": np.float64}
+
+
+def _frame_file_validity(path: Path, frame_size: int) -> str:
+    """"valid", "without scales" (whole, but written before _SCALES were stored) or "damaged": whether a cache
+    entry holds whole frame / labels / is_grid arrays of the configured frame size (it is read fully, so the
+    zip's CRC checks every byte)."""
     from binseg.io.npz import DamagedFileError, read_npz
 
     try:
         arrays = read_npz(path)
     except DamagedFileError:
-        return False
-    expected = {"frame": np.float32, "labels": np.uint8, "is_grid": np.bool_, "padding_value": np.float32}
-    return set(arrays) == set(expected) and all(
-        arrays[name].shape == (() if name == "padding_value" else (frame_size, frame_size))
-        and arrays[name].dtype == dtype for name, dtype in expected.items())
+        return "damaged"
+    for expected, validity in (({**_FRAME_ARRAYS, **_SCALES}, "valid"), (_FRAME_ARRAYS, "without scales")):
+        if set(arrays) == set(expected) and all(
+                arrays[name].shape == ((frame_size, frame_size) if name in ("frame", "labels", "is_grid") else ())
+                and arrays[name].dtype == dtype for name, dtype in expected.items()):
+            return validity
+    return "damaged"
 
 
 def prepare_frames(sources: list[ScanSource], config: PreprocessConfig, cache_dir: Path | None = None, *,
@@ -238,6 +259,15 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
     Padding, and whatever a rotation or scaling brings in from beyond the frame, is exactly padding_value
     (the frame's value on padding, as at inference) with padding_label.
     """
+    frame, labels, _ = augment_frame_and_grid(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
+                                              padding_label=padding_label)
+    return frame, labels
+
+
+def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
+                           augmentation: Augmentation, *, padding_value: float = 0.0,
+                           padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """augment_frame, and the (s, s) bool grid moved as the frame was (the slope channel's mask)."""
     size = frame.shape[0]
     frame = frame.copy()
     if augmentation.dropout > 0:
@@ -265,33 +295,40 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
         labels = np.where(is_grid, labels, padding_label).astype(np.uint8)
     if augmentation.flip:
         if rng.random() < 0.5:
-            frame, labels = frame[:, ::-1], labels[:, ::-1]
+            frame, labels, is_grid = frame[:, ::-1], labels[:, ::-1], is_grid[:, ::-1]
         if rng.random() < 0.5:
-            frame, labels = frame[::-1], labels[::-1]
-    return np.ascontiguousarray(frame), np.ascontiguousarray(labels)
+            frame, labels, is_grid = frame[::-1], labels[::-1], is_grid[::-1]
+    return np.ascontiguousarray(frame), np.ascontiguousarray(labels), np.ascontiguousarray(is_grid)
 
 
 def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.random.Generator,
                 tries: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """A crop_size x crop_size window, redrawn (a few times) while it holds no labelled pixel."""
-    size = frame.shape[0]
+    """A crop_size x crop_size window of a (s, s) or (C, s, s) frame and its (s, s) labels, redrawn (a few times)
+    while it holds no labelled pixel."""
+    size = labels.shape[0]
     for _ in range(tries):
         row, col = rng.integers(0, size - crop_size + 1, size=2)
         window = labels[row:row + crop_size, col:col + crop_size]
         if (window != IGNORE).any():
             break
-    return frame[row:row + crop_size, col:col + crop_size], window
+    return frame[..., row:row + crop_size, col:col + crop_size], window
 
 
 class FrameDataset:
-    """A torch-style dataset over cached frames: item -> ((1, c, c) float32 tensor, (c, c) int64 tensor).
+    """A torch-style dataset over cached frames: item -> ((C, c, c) float32 tensor, (c, c) int64 tensor).
 
     Each item draws its randomness from (seed, epoch, index) so runs are reproducible and workers differ.
     padding_label : the label of the padding: IGNORE (left out of the loss) or BACKGROUND (the paper).
+    input_channels : PreprocessConfig.input_channels; the slope is computed from the augmented heights (a
+        tilt or gain changes it as it would change a real scan's) with the scan's own pixel size.
     """
 
     def __init__(self, paths: list[Path], *, augmentation: Augmentation = NO_AUGMENTATION,
-                 crop_size: int | None = None, seed: int = 0, padding_label: int = IGNORE):
+                 crop_size: int | None = None, seed: int = 0, padding_label: int = IGNORE,
+                 input_channels: tuple[str, ...] = ("height",)):
+        from binseg.framing import check_input_channels
+
+        self.input_channels = check_input_channels(input_channels)
         self.paths = list(paths)
         self.augmentation = augmentation
         self.crop_size = crop_size
@@ -305,18 +342,25 @@ class FrameDataset:
     def __getitem__(self, index: int):
         import torch
 
+        from binseg.framing import frame_channels
+
+        with_slope = self.input_channels != ("height",)
         with np.load(self.paths[index]) as archive:
             frame, labels, is_grid = archive["frame"], archive["labels"], archive["is_grid"]
             padding_value = float(archive["padding_value"])
+            scales = {"pixel_size": float(archive["pixel_size"]), "metres_per_unit": float(archive["scale_m"])} \
+                if with_slope else {"pixel_size": 1.0, "metres_per_unit": 1.0}
         rng = np.random.default_rng((self.seed, self.epoch, index))
         if self.padding_label != IGNORE:
             labels = np.where(is_grid, labels, self.padding_label).astype(np.uint8)
         if self.augmentation != NO_AUGMENTATION:
-            frame, labels = augment_frame(frame, labels, is_grid, rng, self.augmentation, padding_value=padding_value,
-                                          padding_label=self.padding_label)
+            frame, labels, is_grid = augment_frame_and_grid(frame, labels, is_grid, rng, self.augmentation,
+                                                            padding_value=padding_value,
+                                                            padding_label=self.padding_label)
+        channels = frame_channels(frame, is_grid, self.input_channels, **scales)
         if self.crop_size and self.crop_size < frame.shape[0]:
-            frame, labels = random_crop(frame, labels, self.crop_size, rng)
-        return (torch.from_numpy(np.ascontiguousarray(frame))[None],
+            channels, labels = random_crop(channels, labels, self.crop_size, rng)
+        return (torch.from_numpy(np.ascontiguousarray(channels)),
                 torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64)))
 
 

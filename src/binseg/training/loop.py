@@ -66,9 +66,10 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
     val_paths = frames.prepare_frames(val_sources, frame_preprocess, config.cache_dir, progress=config.progress,
                                       description="validation scans")
     padding_label = padding_label_of(config)
+    channels = preprocess.input_channels
     train_set = frames.FrameDataset(train_paths, augmentation=augmentation_of(config), crop_size=config.crop_size,
-                                    seed=config.seed, padding_label=padding_label)
-    val_set = frames.FrameDataset(val_paths, padding_label=padding_label)
+                                    seed=config.seed, padding_label=padding_label, input_channels=channels)
+    val_set = frames.FrameDataset(val_paths, padding_label=padding_label, input_channels=channels)
     # Workers are re-forked each epoch (not persistent) so they see the dataset's new epoch: fresh augmentation.
     loader_options = dict(num_workers=config.num_workers, persistent_workers=False)
     train_loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True,
@@ -78,7 +79,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
     L.seed_everything(config.seed, verbose=False)
     hyper = resolve_hyper(config.arch, **config.hyper)
     module = SegmentationModule(arch=config.arch, hyper=hyper, learning_rate=config.learning_rate,
-                                loss=config.loss, patch_pixels=config.patch_pixels, scheduler=config.scheduler)
+                                loss=config.loss, patch_pixels=config.patch_pixels, scheduler=config.scheduler,
+                                in_channels=len(channels))
     if config.recipe == "paper" and config.arch == "fcn8s" and config.pretrained_backbone is None \
             and config.init_from is None:
         log.warning("recipe paper without --pretrained-backbone: the VGG16 encoder starts from random weights, "
@@ -95,7 +97,7 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         if start.hyper != hyper:
             raise InputError(f"--init-from {config.init_from} has hyperparameters {start.hyper}, this run "
                              f"{hyper}; pass the same --base-channels / --hyper")
-        module.model.load_state_dict(start.model.state_dict())
+        module.model.load_state_dict(_start_state(start, channels, config.init_from))
         # A model fine-tuned from one that recommends localizing the bin (the shipped model) recommends it too.
         if start.meta.get("localize"):
             inherited_meta["localize"] = True
@@ -135,6 +137,22 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
                            started, inherited_meta)
     finally:
         trainer.strategy.barrier("binseg-export")
+
+
+def _start_state(start, channels: tuple[str, ...], init_from: Path) -> dict:
+    """The --init-from model's weights for this run's input channels: the same, or a height-only model's
+    first convolution widened by zero weights for the slope (the widened model's logits are the old model's
+    until training moves them)."""
+    from binseg.network.build import widen_input
+
+    own = start.preprocess.input_channels
+    if own == channels:
+        return start.model.state_dict()
+    if channels[:len(own)] != own:
+        raise InputError(f"--init-from {init_from} takes input channels {','.join(own)}, this run "
+                         f"{','.join(channels)}; pass --input-channels {','.join(own)}, or start from a model "
+                         "with fewer channels")
+    return widen_input(start.model.state_dict(), arch=start.arch, in_channels=len(channels))
 
 
 def _restrict_to_cell(train_sources, val_sources, preprocess: PreprocessConfig, cell_path: Path):
@@ -212,7 +230,7 @@ def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, 
     from binseg.network.checkpoint import save_checkpoint
 
     arch = module.hparams["arch"]
-    model = create_model(arch, **hyper)
+    model = create_model(arch, in_channels=len(preprocess.input_channels), **hyper)
     record = _read_lightning_checkpoint(ckpt)
     state = {k[len("model."):]: v for k, v in record["state_dict"].items() if k.startswith("model.")}
     try:

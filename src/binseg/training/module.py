@@ -1,4 +1,4 @@
-"""The one LightningModule: model, loss, metrics, optimizer. Batches are ((B, 1, s, s) float32 frames,
+"""The one LightningModule: model, loss, metrics, optimizer. Batches are ((B, C, s, s) float32 frames,
 (B, s, s) int64 labels with IGNORE on padding). The patch-wise baseline trains on patches around randomly
 drawn labelled pixels of the same frames."""
 
@@ -19,13 +19,14 @@ from binseg.types import IGNORE
 class SegmentationModule(L.LightningModule):
     """arch/hyper : the network (see binseg.network.build). learning_rate : Adam's step size.
     loss : a key of binseg.training.losses.LOSSES. patch_pixels : pixels drawn per batch for patch-wise models.
-    scheduler : "plateau" (halve the step when the validation loss stalls) or "none" (a fixed step, the paper)."""
+    scheduler : "plateau" (halve the step when the validation loss stalls) or "none" (a fixed step, the paper).
+    in_channels : C, the input channels of the frames (len(PreprocessConfig.input_channels))."""
 
     def __init__(self, *, arch: str, hyper: dict, learning_rate: float, loss: str = "class_mean",
-                 patch_pixels: int = 1024, scheduler: str = "plateau"):
+                 patch_pixels: int = 1024, scheduler: str = "plateau", in_channels: int = 1):
         super().__init__()
         self.save_hyperparameters()
-        self.model = create_model(arch, **hyper)
+        self.model = create_model(arch, in_channels=in_channels, **hyper)
         self.loss_fn = get_loss(loss)
         self.learning_rate = learning_rate
         self.patch_pixels = patch_pixels
