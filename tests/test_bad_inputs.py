@@ -43,6 +43,7 @@ CASES = [
     ("project-frame-size-100", "project {cloud} --out {out} --frame-size 100", r"frame size 100 is not a multiple of 32; choose e\.g\. 96 or 128"),
     ("project-frame-size-negative", "project {cloud} --out {out} --frame-size -32", r"frame size must be a positive integer, got -32"),
     ("project-frame-size-word", "project {cloud} --out {out} --frame-size big", r"argument --frame-size: invalid int value: 'big'; see `binseg project --help`"),
+    ("project-input-channels-slope-only", "project {cloud} --out {out} --input-channels slope", r"argument --input-channels: invalid choice: 'slope'"),
     ("project-fill-kernel-even", "project {cloud} --out {out} --fill-kernel 4", r"fill kernel must be an odd integer >= 3, got 4"),
     ("project-pixel-size-word", "project {cloud} --out {out} --pixel-size fine", r"--pixel-size must be millimetres or 'auto', got 'fine'"),
     ("project-pixel-size-negative", "project {cloud} --out {out} --pixel-size -1", r"pixel size"),
@@ -89,6 +90,9 @@ CASES = [
     ("train-hyper-base-channels-negative", "train {dataset} --out {out} --hyper base_channels=-4", r"base_channels"),
     ("train-base-channels-negative", "train {dataset} --out {out} --base-channels -4", r"base_channels"),
     ("train-hyper-unknown", "train {dataset} --out {out} --hyper depth=3", r"depth"),
+    ("train-hyper-in-channels", "train {dataset} --out {out} --hyper in_channels=2", r"in_channels is not a hyperparameter.*--input-channels height,slope"),
+    ("train-input-channels-unknown", "train {dataset} --out {out} --input-channels height,normals", r"argument --input-channels: invalid choice: 'height,normals'"),
+    ("train-input-channels-pcnn", "train {dataset} --out {out} --arch pcnn --input-channels height,slope", r"arch 'pcnn' .* takes the height channel only, got 2 input channels"),
     ("train-hyper-no-equals", "train {dataset} --out {out} --hyper levels", r"NAME=VALUE|levels"),
     ("train-epochs-zero", "train {dataset} --out {out} --epochs 0", r"epochs"),
     # --- experiment table1: refused before anything is trained or written ---------------------------------------

@@ -97,6 +97,7 @@ def load_checkpoint(path: Path, *, arch: str | None = None) -> LoadedModel:
     try:
         # The file's own shapes must be the shapes its hyperparameters build, checked on torch's meta device
         # before anything is allocated: a 5 KB file may not claim a network of gigabytes.
+        resolve_hyper(stored_arch, **hyper)  # a stored "in_channels" is refused by name, not taken as the keyword
         expected = state_shapes(stored_arch, in_channels=in_channels, **hyper)
     except InputError as error:
         raise InputError(f"model {path}: {error}") from None

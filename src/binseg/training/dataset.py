@@ -267,7 +267,8 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
 def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
                            augmentation: Augmentation, *, padding_value: float = 0.0,
                            padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """augment_frame, and the (s, s) bool grid moved as the frame was (the slope channel's mask)."""
+    """augment_frame, and the slope channel's (s, s) bool mask: the grid pixels moved as the frame was, less
+    those a rotation or scaling interpolated from padding too (the slope would call that blend a wall)."""
     size = frame.shape[0]
     frame = frame.copy()
     if augmentation.dropout > 0:
@@ -289,10 +290,13 @@ def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.nd
         matrix = cv2.getRotationMatrix2D(((size - 1) / 2, (size - 1) / 2), angle, scale)
         frame = cv2.warpAffine(frame, matrix, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
         labels = cv2.warpAffine(labels, matrix, (size, size), flags=cv2.INTER_NEAREST, borderValue=IGNORE)
+        inside = cv2.warpAffine(is_grid.astype(np.float32), matrix, (size, size), flags=cv2.INTER_LINEAR,
+                                borderValue=0)
         is_grid = cv2.warpAffine(is_grid.astype(np.uint8), matrix, (size, size), flags=cv2.INTER_NEAREST,
                                  borderValue=0).astype(bool)
         frame = np.where(is_grid, frame, np.float32(padding_value)).astype(np.float32)
         labels = np.where(is_grid, labels, padding_label).astype(np.uint8)
+        is_grid = is_grid & (inside > 1 - 1e-3)
     if augmentation.flip:
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[:, ::-1], labels[:, ::-1], is_grid[:, ::-1]
@@ -353,10 +357,13 @@ class FrameDataset:
         rng = np.random.default_rng((self.seed, self.epoch, index))
         if self.padding_label != IGNORE:
             labels = np.where(is_grid, labels, self.padding_label).astype(np.uint8)
-        if self.augmentation != NO_AUGMENTATION:
+        if self.augmentation != NO_AUGMENTATION and with_slope:
             frame, labels, is_grid = augment_frame_and_grid(frame, labels, is_grid, rng, self.augmentation,
                                                             padding_value=padding_value,
                                                             padding_label=self.padding_label)
+        elif self.augmentation != NO_AUGMENTATION:
+            frame, labels = augment_frame(frame, labels, is_grid, rng, self.augmentation, padding_value=padding_value,
+                                          padding_label=self.padding_label)
         channels = frame_channels(frame, is_grid, self.input_channels, **scales)
         if self.crop_size and self.crop_size < frame.shape[0]:
             channels, labels = random_crop(channels, labels, self.crop_size, rng)

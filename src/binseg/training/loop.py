@@ -41,7 +41,9 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         raise InputError(f"crop size {config.crop_size} must not exceed the frame size {preprocess.frame_size}")
     import torch
 
-    from binseg.network.build import resolve_hyper
+    from binseg.network.build import resolve_hyper, state_shapes
+
+    state_shapes(config.arch, in_channels=len(preprocess.input_channels), **config.hyper)  # pcnn: height only
     from binseg.training import dataset as frames
     from binseg.training.module import SegmentationModule
 

@@ -217,8 +217,9 @@ def make_train_config(**options) -> TrainConfig:
         from binseg._checks import check_frame_size
 
         check_frame_size(config.crop_size)
-    from binseg.network.build import state_shapes
+    from binseg.network.build import resolve_hyper, state_shapes
 
+    resolve_hyper(config.arch, **config.hyper)  # "in_channels" refused by name (state_shapes takes it as a keyword)
     state_shapes(config.arch, **config.hyper)  # unknown, out-of-range or too large hyperparameters, before any work
     if config.pretrained_backbone is not None and config.arch != "fcn8s":
         raise InputError(f"a pretrained backbone is a VGG16 for arch fcn8s, got arch {config.arch!r}")
