@@ -259,16 +259,23 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
     Padding, and whatever a rotation or scaling brings in from beyond the frame, is exactly padding_value
     (the frame's value on padding, as at inference) with padding_label.
     """
-    frame, labels, _ = augment_frame_and_grid(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
-                                              padding_label=padding_label)
+    frame, labels, _ = _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
+                                padding_label=padding_label, with_slope_mask=False)
     return frame, labels
 
 
 def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
                            augmentation: Augmentation, *, padding_value: float = 0.0,
                            padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """augment_frame, and the slope channel's (s, s) bool mask: the grid pixels moved as the frame was, less
-    those a rotation or scaling interpolated from padding too (the slope would call that blend a wall)."""
+    """augment_frame (the same draws, the same frame and labels), and the slope channel's (s, s) bool mask: the
+    grid pixels moved as the frame was, less those a rotation or scaling interpolated from padding too (the slope
+    would call that blend a wall)."""
+    return _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
+                    padding_label=padding_label, with_slope_mask=True)
+
+
+def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, padding_label, with_slope_mask):
+    """augment_frame's work; the slope mask (None unless asked: it costs one more warp) comes third."""
     size = frame.shape[0]
     frame = frame.copy()
     if augmentation.dropout > 0:
@@ -291,18 +298,20 @@ def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.nd
         frame = cv2.warpAffine(frame, matrix, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
         labels = cv2.warpAffine(labels, matrix, (size, size), flags=cv2.INTER_NEAREST, borderValue=IGNORE)
         inside = cv2.warpAffine(is_grid.astype(np.float32), matrix, (size, size), flags=cv2.INTER_LINEAR,
-                                borderValue=0)
+                                borderValue=0) if with_slope_mask else None
         is_grid = cv2.warpAffine(is_grid.astype(np.uint8), matrix, (size, size), flags=cv2.INTER_NEAREST,
                                  borderValue=0).astype(bool)
         frame = np.where(is_grid, frame, np.float32(padding_value)).astype(np.float32)
         labels = np.where(is_grid, labels, padding_label).astype(np.uint8)
-        is_grid = is_grid & (inside > 1 - 1e-3)
+        if with_slope_mask:
+            is_grid = is_grid & (inside > 1 - 1e-3)
     if augmentation.flip:
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[:, ::-1], labels[:, ::-1], is_grid[:, ::-1]
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[::-1], labels[::-1], is_grid[::-1]
-    return np.ascontiguousarray(frame), np.ascontiguousarray(labels), np.ascontiguousarray(is_grid)
+    slope_mask = np.ascontiguousarray(is_grid) if with_slope_mask else None
+    return np.ascontiguousarray(frame), np.ascontiguousarray(labels), slope_mask
 
 
 def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.random.Generator,
