@@ -1,11 +1,13 @@
 """The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
 
-    .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx]
+    .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx] [--track]
 
 Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
 would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
 left out), so they are what pose estimation sees. Prints one markdown row per scan and the mean over scans.
 The PhoXi scans are a development set: nothing in binseg is fitted to them.
+By default each scan gets its own bin detection; --track segments them in order with one Segmenter that tracks
+the bin (binseg.localization.track), as a cell that scans one bin again and again would.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="torch", choices=("torch", "onnx"))
+    parser.add_argument("--track", action="store_true", help="one bin-tracking Segmenter for the scans, in order")
     from binseg.segment import add_decision_arguments, add_localize_arguments
 
     add_localize_arguments(parser)  # default: as the model recommends, as `binseg segment` does
@@ -37,7 +40,7 @@ def main() -> None:
     from binseg.segment import Segmenter
 
     segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
-                               decision_margin=args.decision_margin, track_bin=False)  # a detection per scan
+                               decision_margin=args.decision_margin, track_bin=args.track)
     scans = read_dataset_scans(args.data)
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
           f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}\n")
@@ -45,10 +48,15 @@ def main() -> None:
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     total = np.zeros((2, 2), dtype=np.int64)
     per_scan = []
+    if args.track:
+        segmenter.segment(scans[0].points)  # warm-up, then the tracked bin is dropped: the first scan detects
+        segmenter.forget_bin()
     for scan in scans:
-        segmenter.segment(scan.points)  # warm-up: the figure below is steady state
+        if not args.track:
+            segmenter.segment(scan.points)  # warm-up: the figure below is steady state
         start = time.perf_counter()
-        labels = segmenter(scan.points)
+        result = segmenter.segment(scan.points)
+        labels = result.labels
         elapsed = (time.perf_counter() - start) * 1e3
         confusion = confusion_matrix(labels.reshape(-1), scan.labels.reshape(-1))  # IGNORE (no depth) left out
         total += confusion
@@ -56,7 +64,7 @@ def main() -> None:
         per_scan.append((background + workpiece) / 2)
         share = confusion[1].sum() / confusion.sum()
         print(f"| {scan.name} | {confusion.sum():,} | {share:.1%} | {background:.2%} | {workpiece:.2%} | "
-              f"{per_scan[-1]:.2%} | {elapsed:.0f} |")
+              f"{per_scan[-1]:.2%} | {elapsed:.0f} |" + (f" bin {result.localization}" if args.track else ""))
     background, workpiece = iou_per_class(total)
     print(f"| **all points** | {total.sum():,} | | {background:.2%} | {workpiece:.2%} | "
           f"**{(background + workpiece) / 2:.2%}** | |")
