@@ -29,12 +29,12 @@ def signature():
 def test_the_same_bin_with_another_fill_and_other_noise_matches(signature):
     check = check_signature(signature, _scene(num_parts=12, seed=2))
     assert check.matches
-    assert max(check.differences_m) <= 0.002 and min(check.compared_share) >= 0.5
+    assert max(check.gains_m) <= 0.001 and min(check.compared_share) >= 0.5
 
 
 @pytest.mark.parametrize("changes", [dict(centre_xy=(0.012, 0.0)), dict(centre_xy=(0.0, -0.012)),
-                                     dict(yaw_deg=3.0), dict(inner_half_xy=(0.25, 0.18))],
-                         ids=["moved_x_12mm", "moved_y_12mm", "turned_3deg", "another_bin"])
+                                     dict(yaw_deg=2.0), dict(centre_xy=(0.006, 0.0)), dict(inner_half_xy=(0.25, 0.18))],
+                         ids=["moved_x_12mm", "moved_y_12mm", "turned_2deg", "moved_x_6mm", "another_bin"])
 def test_a_moved_turned_or_swapped_bin_does_not_match(signature, changes):
     assert not check_signature(signature, _scene(**changes)).matches
 

@@ -37,15 +37,15 @@ MIN_COMPARED = 0.5
 #: Height differences are capped at this (metres), so that a cell's weight is bounded: a moved wall turns
 #: each cell it uncovers into one capped difference, whatever lies beyond it.
 DIFFERENCE_CAP = 0.03
-#: A sector still shows the bin where its mean capped height difference is within this (metres). A rim that moved outward by s uncovers a strip s wide of
-#: the 3 cm band, about s / 3 cm x DIFFERENCE_CAP = s of mean difference; a rigid bin that moves, moves
-#: outward somewhere, so moves of about this size and more show on at least one side.
-MAX_DIFFERENCE = 0.002
-#: Beyond it (a noisy sensor, parts seen through a lattice wall), the sector is compared at the band shifted
-#: by up to this many cells each way: the bin is where it was when no shift fits better than no shift by more
-#: than MAX_GAIN (metres), and the best fit is within MAX_FIT (metres; else it is another bin or scene).
+#: The check compares each sector's band with the new scan's at no shift and shifted by up to SEARCH_CELLS
+#: cells each way. A rim that moved outward by s uncovers a strip s wide of the band, which raises the mean
+#: capped difference at no shift and lowers it at a shift towards the move; a rigid bin that moves, moves
+#: outward somewhere. So the bin is where it was when, in every sector, no shift fits better than no shift
+#: by more than MAX_GAIN (metres): sensor noise, and parts seen through a lattice wall, raise the difference
+#: at every shift alike (tests/test_track.py and docs/LOCALIZATION.md give what this catches).
 SEARCH_CELLS = 1
-MAX_GAIN = 0.0015
+MAX_GAIN = 0.001
+#: ... and the fit at no shift is within MAX_FIT (metres): else it is another bin, or another scene.
 MAX_FIT = 0.012
 #: A kept detection is replaced by a fresh one after this many scans even when it still matches, so that a
 #: detection made while the bin was full (its floor hidden) does not outlive the fill.
@@ -70,12 +70,13 @@ class BinSignature:
 
 @dataclass(frozen=True)
 class TrackCheck:
-    """How a scan compares with a signature: per judged sector, its mean capped height difference (metres)
-    and the share of its cells measured again; matches when every sector was seen again and shows the bin
-    where it was (the constants above)."""
+    """How a scan compares with a signature: per judged sector, its mean capped height difference at no shift,
+    how much better the best one-cell shift fits (both metres), and the share of its cells measured again;
+    matches when every sector was seen again and shows the bin where it was (the constants above)."""
 
     matches: bool
     differences_m: tuple[float, ...]
+    gains_m: tuple[float, ...]
     compared_share: tuple[float, ...]
 
 
@@ -147,16 +148,13 @@ def check_signature(signature: BinSignature, points: np.ndarray) -> TrackCheck:
     differences, counts = _sector_differences(signature, depth)
     compared_share = counts[judged] / total[judged]
     differences = differences[judged]
-    matches = bool(np.all(compared_share >= MIN_COMPARED))
-    unsure = differences > MAX_DIFFERENCE
-    if matches and unsure.any():
-        steps = range(-SEARCH_CELLS, SEARCH_CELLS + 1)
-        shifted = np.array([_sector_differences(signature, depth, dr, dc)[0][judged]
-                            for dr in steps for dc in steps if (dr, dc) != (0, 0)])
-        best = shifted.min(axis=0)
-        fits = (differences - best <= MAX_GAIN) & (best <= MAX_FIT)
-        matches = bool(np.all(fits | ~unsure))
+    steps = range(-SEARCH_CELLS, SEARCH_CELLS + 1)
+    best_shifted = np.min([_sector_differences(signature, depth, dr, dc)[0][judged]
+                           for dr in steps for dc in steps if (dr, dc) != (0, 0)], axis=0)
+    matches = bool(np.all(compared_share >= MIN_COMPARED) and np.all(differences - best_shifted <= MAX_GAIN)
+                   and np.all(differences <= MAX_FIT))
     return TrackCheck(matches=matches, differences_m=tuple(round(float(d), 5) for d in differences),
+                      gains_m=tuple(round(float(g), 5) for g in differences - best_shifted),
                       compared_share=tuple(round(float(c), 3) for c in compared_share))
 
 
