@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # flat | evaluate | all (= uncropped, floor, flat, evaluate; the shipped model) | uncropped, floor, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # flat | evaluate | all (= uncropped, floor, flat, evaluate; the shipped model) | hard (stage 7 candidates, after all) | uncropped, floor, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -161,6 +161,35 @@ if [[ $STEP == flat || $STEP == all ]]; then
   cp "$DATA/stage6_cal.pt" src/binseg/models/default.pt
 fi
 
+# Stage 7 candidates (session 2026-12-18, docs/MODEL.md): stage 6 trained 55 min more with 192 randomized scenes of
+# the cells where it lost most (a robot over the bin, the RealSense-like sensor, damaged bins; u4), with a rehearsal
+# subset of the earlier data; with and without the slope input channel (INPUT_CHANNELS), the ablation of issue 10.
+if [[ $STEP == hard ]]; then
+  FACT=("--robot yes" "--sensor realsense" "--bin-style damaged")
+  for i in "${!RPARTS[@]}"; do
+    "$BINSEG" simulate --randomize ${FACT[$((i % 3))]} --out "$DATA/u4/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
+      --seed $((1400 + i)) --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  for i in "${!RTEST[@]}"; do
+    "$BINSEG" simulate --randomize ${FACT[$((i % 3))]} --out "$DATA/u4/test/$i-${RTEST[$i]}" --workpiece "${RTEST[$i]}" \
+      --seed $((1990 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  # Rehearsal: stage 4's scenes, 12 scans each instead of 24 (u12), and the first batch of stage 5's (u2/train/[0-9]*).
+  for i in "${!RPARTS[@]}"; do
+    "$BINSEG" simulate --randomize --out "$DATA/u12/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
+      --seed $((400 + i)) --scans 12 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  CHANNELS=${INPUT_CHANNELS:-height}
+  HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
+  "$BINSEG" train "${HARD_DATA[@]}" \
+    --out "$DATA/s7/${CHANNELS//,/_}" --init-from "$DATA/stage6_cal.pt" --input-channels "$CHANNELS" \
+    --height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 3e-4 --seed 5 \
+    --max-minutes "${MINUTES9:-55}" --num-threads 1
+  "$BINSEG" calibrate --model "$DATA/s7/${CHANNELS//,/_}/best.pt" --no-progress --out "$DATA/stage7_${CHANNELS//,/_}.pt" \
+    --data "${HARD_DATA[@]}"
+fi
+
 if [[ $STEP == finetune ]]; then
   # Stage 2 (not shipped, see docs/MODEL.md): fine-tune for real scans: floor around the bin, tilted bins,
   # other height spreads. Better on unseen parts and the real PhoXi scans, 1.1 points worse on the test set.
@@ -170,7 +199,7 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen u/test u2/test u3/test; do
+  for set in test unseen u/test u2/test u3/test u4/test; do
     [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
