@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # flat | evaluate | all (= uncropped, floor, flat, evaluate; the shipped model) | hard (stage 7 candidates, after all) | uncropped, floor, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # hard | evaluate | all (= uncropped, floor, flat, hard, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -164,7 +164,8 @@ fi
 # Stage 7 candidates (session 2026-12-18, docs/MODEL.md): stage 6 trained 55 min more with 192 randomized scenes of
 # the cells where it lost most (a robot over the bin, the RealSense-like sensor, damaged bins; u4), with a rehearsal
 # subset of the earlier data; with and without the slope input channel (INPUT_CHANNELS), the ablation of issue 10.
-if [[ $STEP == hard ]]; then
+if [[ $STEP == hard || $STEP == all ]]; then
+  INPUT_CHANNELS=${INPUT_CHANNELS:-height,slope}  # `make model`: the shipped arm; INPUT_CHANNELS=height for the other
   FACT=("--robot yes" "--sensor realsense" "--bin-style damaged")
   for i in "${!RPARTS[@]}"; do
     "$BINSEG" simulate --randomize ${FACT[$((i % 3))]} --out "$DATA/u4/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
@@ -179,7 +180,7 @@ if [[ $STEP == hard ]]; then
     "$BINSEG" simulate --randomize --out "$DATA/u12/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
       --seed $((400 + i)) --scans 12 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
   done
-  CHANNELS=${INPUT_CHANNELS:-height}
+  CHANNELS=$INPUT_CHANNELS
   HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
   "$BINSEG" train "${HARD_DATA[@]}" \
     --out "$DATA/s7/${CHANNELS//,/_}" --init-from "$DATA/stage6_cal.pt" --input-channels "$CHANNELS" \
@@ -188,6 +189,8 @@ if [[ $STEP == hard ]]; then
     --max-minutes "${MINUTES9:-55}" --num-threads 1
   "$BINSEG" calibrate --model "$DATA/s7/${CHANNELS//,/_}/best.pt" --no-progress --out "$DATA/stage7_${CHANNELS//,/_}.pt" \
     --data "${HARD_DATA[@]}"
+  # Shipped: the arm with the slope channel (best mean over the six simulated test sets, docs/MODEL.md).
+  if [[ $CHANNELS == height,slope ]]; then cp "$DATA/stage7_height_slope.pt" src/binseg/models/default.pt; fi
 fi
 
 if [[ $STEP == finetune ]]; then
