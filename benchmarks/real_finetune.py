@@ -86,6 +86,7 @@ def main() -> None:
                                      "--pixel-size", f"{preprocess.pixel_size * 1000:g}",
                                      "--pixel-size-rule", preprocess.pixel_size_rule,
                                      "--height-input", preprocess.height_input,
+                                     "--input-channels", ",".join(preprocess.input_channels),
                                      "--split-file", str(split), "--lr", str(args.lr), "--batch-size", "2",
                                      "--crop-size", "160", "--max-minutes", str(args.minutes), "--gain", "0",
                                      "--tilt", "0.1", "--no-progress"], check=True)

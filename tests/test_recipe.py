@@ -215,3 +215,25 @@ def test_a_short_paper_recipe_run_uses_a_fixed_adam_step_and_keeps_the_lowest_va
     with open(tmp_path / "run" / "logs" / "version_0" / "metrics.csv") as handle:
         val_losses = [float(row["val_loss"]) for row in csv.DictReader(handle) if row.get("val_loss")]
     assert len(val_losses) == 2 and loaded.meta["best_val_loss"] == pytest.approx(min(val_losses), rel=1e-6)
+
+
+def test_init_from_inherits_the_start_models_network_and_preprocessing(tmp_path):
+    # Fine-tuning the shipped model needs only --init-from: its arch, hyperparameters, input (floor heights and
+    # slope), pixel size rule and frame come with it; flags given still change them.
+    from binseg.network.build import create_model
+    from binseg.network.checkpoint import save_checkpoint
+
+    preprocess = PreprocessConfig(pixel_size=0.0025, pixel_size_rule="auto", frame_size=96, height_input="floor",
+                                  input_channels=("height", "slope"))
+    hyper = {"base_channels": 4, "levels": 2}
+    save_checkpoint(tmp_path / "start.pt", create_model("unet", in_channels=2, **hyper), arch="unet", hyper=hyper,
+                    preprocess=preprocess)
+    train_config, config = _resolved(["--init-from", str(tmp_path / "start.pt")])
+    assert train_config.arch == "unet" and train_config.hyper["base_channels"] == 4 and train_config.hyper["levels"] == 2
+    assert config == preprocess
+    train_config, config = _resolved(["--init-from", str(tmp_path / "start.pt"), "--frame-size", "64",
+                                      "--base-channels", "8"])
+    assert config.frame_size == 64 and config.input_channels == ("height", "slope") and config.pixel_size == 0.0025
+    assert train_config.hyper == {"base_channels": 8}  # given: the start's other hyperparameters are not merged in
+    _, config = _resolved(["--init-from", str(tmp_path / "start.pt"), "--recipe", "realtime"])
+    assert config.input_channels == ("height",)  # a recipe named: its preprocessing, as without --init-from

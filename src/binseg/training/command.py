@@ -16,11 +16,28 @@ def resolve_train_args(args):
     from binseg.training.options import make_train_config, recipe_preprocess, train_options_from_args
 
     options = train_options_from_args(args)
+    base = recipe_preprocess(options.get("recipe", "realtime"))
+    if options.get("init_from") is not None and "recipe" not in options:
+        base = _inherit_start_model(options, args)
     if args.base_channels is not None:
         arch = make_train_config(**{k: v for k, v in options.items() if k in ("recipe", "arch")}).arch
         options.setdefault("hyper", {}).setdefault("channels" if arch == "pcnn" else "base_channels",
                                                    args.base_channels)
-    return options, preprocess_config_from_args(args, base=recipe_preprocess(options.get("recipe", "realtime")))
+    return options, preprocess_config_from_args(args, base=base)
+
+
+def _inherit_start_model(options: dict, args):
+    """Fine-tuning (--init-from) starts from the model's own network and preprocessing: its arch, its
+    hyperparameters (unless --arch names another, or --hyper / --base-channels are given) and its
+    PreprocessConfig (input, channels, pixel size, frame), which preprocessing flags given still change.
+    Returns that PreprocessConfig."""
+    from binseg.network.checkpoint import load_checkpoint
+
+    start = load_checkpoint(Path(options["init_from"]))
+    options.setdefault("arch", start.arch)
+    if options["arch"] == start.arch and "hyper" not in options and args.base_channels is None:
+        options["hyper"] = dict(start.hyper)
+    return start.preprocess
 
 
 def _run_train(args) -> int:

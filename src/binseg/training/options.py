@@ -110,7 +110,8 @@ class TrainConfig:
     pretrained_backbone: Path | None = _option(None, "model", "fcn8s: torchvision vgg16 ImageNet weights (.pth) to "
                                                "start from; never downloaded", type=Path, metavar="FILE")
     init_from: Path | None = _option(None, "model", "start from this binseg checkpoint's weights (fine-tune, e.g. "
-                                     "the shipped model on your cell's scans); same arch and hyperparameters",
+                                     "the shipped model on your cell's scans); its arch, hyperparameters and "
+                                     "preprocessing come with it unless flags (or --recipe) say otherwise",
                                      type=Path, metavar="MODEL.pt")
     accelerator: str = _option("auto", "run", "Lightning accelerator: auto, cpu, gpu", show_default=True)
     devices: str | int = _option("auto", "run", "Lightning devices: auto, N", type=_devices)
