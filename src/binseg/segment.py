@@ -9,14 +9,14 @@ Every path from a cloud to labels (this API, `binseg segment`, `binseg evaluate`
 binseg.pipeline.segment_cloud; a Segmenter only holds the model and its preprocessing.
 
 Bin tracking: a Segmenter that localizes keeps the last bin it detected and reuses it while a new scan still
-shows that bin's rim and wall tops where they were (binseg.localization.track: about 2 ms instead of a 30-50 ms
+shows that bin's rim and wall tops where they were (binseg.localization.track: about 4 ms instead of a 30-50 ms
 detection); a moved, swapped or covered bin is detected again. `track_bin=False` (`segment --no-track`) detects
 in every scan; evaluation always does, so that each scan is judged on its own.
 
 Thread safety: apart from the tracked bin (behind a lock), a Segmenter is read-only after load(); segment()
 allocates its own arrays, PyTorch inference in inference_mode and onnxruntime's InferenceSession.run are safe to
-call from several threads. Each call
-already uses all cores, so threads add latency, not throughput: prefer one Segmenter per process.
+call from several threads. Each call already uses all cores, so threads add latency, not throughput: prefer one
+Segmenter per process.
 
 Threads: by default the network uses default_num_threads() (half the available cores, at least one): with
 every core, one other busy process makes each parallel step wait for the thread that shares its core
