@@ -72,7 +72,7 @@ def main() -> None:
     split = args.work / "val_scans.txt"
     split.write_text("".join(f"{Path(v).name}/{d.name}\n" for v in val for d in list_scan_dirs(Path(v))))
     loaded = load_checkpoint(args.model)
-    shipped = Segmenter.from_loaded(loaded)
+    shipped = Segmenter.from_loaded(loaded, track_bin=False)  # each scan on its own detection, as real.py
     hyper_flags = [f"--hyper={name}={json.dumps(value)}" for name, value in loaded.hyper.items()]
     preprocess = loaded.preprocess
     rows = []
@@ -92,8 +92,10 @@ def main() -> None:
                                      "--tilt", "0.1", "--no-progress"], check=True)
         # Localized as the given model recommends, and with its decision margin, before and after (a fine-tuned
         # checkpoint carries the recommendation to localize but no margin: calibration is a separate step).
-        tuned = Segmenter.load(run / "best.pt", localize=shipped.localize, decision_margin=shipped.decision_margin)
-        last = Segmenter.load(run / "last.pt", localize=shipped.localize, decision_margin=shipped.decision_margin)
+        tuned = Segmenter.load(run / "best.pt", localize=shipped.localize, decision_margin=shipped.decision_margin,
+                               track_bin=False)
+        last = Segmenter.load(run / "last.pt", localize=shipped.localize, decision_margin=shipped.decision_margin,
+                              track_bin=False)
         rows.append((scan.name, _point_miou(shipped, scan), _point_miou(tuned, scan), _point_miou(last, scan)))
     print(f"\nmodel: {args.model}; fine-tuned {args.minutes:g} min per held-out scan on the other "
           f"{len(scans) - 1} real scans (lr {args.lr:g}); checkpoint chosen on {len(val)} simulated dataset(s)\n")
