@@ -25,7 +25,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
-    parser.add_argument("--backend", default="torch", choices=("torch", "onnx"))
+    parser.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     parser.add_argument("--track", action="store_true", help="one bin-tracking Segmenter for the scans, in order")
     from binseg.segment import add_decision_arguments, add_localize_arguments
 

@@ -117,7 +117,7 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; scan "
           f"{points.shape[0]}x{points.shape[1]}, {finite} valid points")
     results = {}
-    for backend in ("torch", "onnx"):
+    for backend in ("torch", "onnx"):  # each named: the default, auto, is onnx where onnxruntime is installed
         # The default tracks the bin (a detection in the first scan, a check in each later one); "detect" finds
         # it afresh in every scan (track_bin=False), as a scan of a new cell or a moved bin costs.
         for name, track in (("", True), (" detect", False)):
@@ -142,9 +142,11 @@ def main() -> None:
 
         # A fixed cell measured once (`binseg cell`, here from this scan): no detection per scan.
         cell = Cell.from_detection(detect_bin(points))
-        pair = {"new": Segmenter.load(args.model), "old": Segmenter.load(args.compare_model),
-                "new_cell": Segmenter.load(args.model, cell=cell),
-                "new_detect": Segmenter.load(args.model, track_bin=False)}
+        pair = {"new": Segmenter.load(args.model, backend="torch"),
+                "old": Segmenter.load(args.compare_model, backend="torch"),
+                "new_cell": Segmenter.load(args.model, backend="torch", cell=cell),
+                "new_detect": Segmenter.load(args.model, backend="torch", track_bin=False),
+                "new_default": Segmenter.load(args.model)}
         medians = {name: time_segmenter(seg, points, args.repeats)["segment_total"] for name, seg in pair.items()}
         print(f"torch whole pipeline with a measured cell (--cell, no detection per scan): new "
               f"{medians['new_cell']:.1f} ms; new with a cell / old = {medians['new_cell'] / medians['old']:.2f}x")
@@ -154,6 +156,8 @@ def main() -> None:
               f", old {args.compare_model} {medians['old']:.1f} ms (localize "
               f"{'on' if pair['old'].localize else 'off'}); new / old = {medians['new'] / medians['old']:.2f}x "
               f"(target: new <= 50 ms: {'met' if medians['new'] <= 50 else 'NOT met'})")
+        print(f"the default backend ({pair['new_default'].backend}), bin tracked: new {medians['new_default']:.1f} ms "
+              f"(target <= 50 ms: {'met' if medians['new_default'] <= 50 else 'NOT met'})")
 
     if not args.skip_fcn:
         import torch

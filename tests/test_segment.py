@@ -67,7 +67,7 @@ def test_frame_crop_gives_background(rule_model, boxes):
     # -5): the 10 lowest-x columns (where most of the first box lies), the 9 highest-x ones, the 5 lowest-y
     # and the 4 highest-y rows are cropped away and labelled background.
     config = PreprocessConfig(pixel_size=PIXEL, pixel_size_rule="fixed", frame_size=32, fill_kernel=3)
-    segmenter = Segmenter(Segmenter.load(rule_model)._predict_logits, config, info={}, backend="torch")
+    segmenter = Segmenter(Segmenter.load(rule_model, backend="torch")._predict_logits, config, info={}, backend="torch")
     result = segmenter.segment(boxes.points)
     col = np.round(boxes.points[:, 0] / PIXEL).astype(int)
     row = np.round(boxes.points[:, 1] / PIXEL).astype(int)
@@ -79,8 +79,17 @@ def test_frame_crop_gives_background(rule_model, boxes):
 
 def test_torch_and_onnx_backends_agree_with_the_truth(rule_model, boxes):
     pytest.importorskip("onnxruntime")
-    for backend in ("torch", "onnx"):
+    for backend in ("torch", "onnx", "auto"):
         assert np.array_equal(Segmenter.load(rule_model, backend=backend)(boxes.points), boxes.labels), backend
+    assert Segmenter.load(rule_model).backend == "onnx"  # auto, where onnxruntime is installed
+
+
+def test_auto_backend_falls_back_to_torch_without_onnxruntime(rule_model, boxes, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if not installed: importing it fails
+    segmenter = Segmenter.load(rule_model)
+    assert segmenter.backend == "torch" and np.array_equal(segmenter(boxes.points), boxes.labels)
 
 
 def test_nan_points_are_background_and_counted(segmenter, boxes):
@@ -272,11 +281,13 @@ def test_exported_onnx_model_segments_like_its_checkpoint(tmp_path, rule_model, 
     assert np.array_equal(from_onnx, boxes.labels)
     np.save(tmp_path / "scan.npy", boxes.points)
     out = tmp_path / "out"
-    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--out", str(out)]) == 2
+    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--backend", "torch",
+                 "--out", str(out)]) == 2
     assert "use --backend onnx" in capsys.readouterr().err and not out.exists()
-    assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), "--backend", "onnx",
-                 "--out", str(out)]) == 0
-    assert np.array_equal(np.load(out / "labels.npy"), from_onnx)
+    for backend in (["--backend", "onnx"], []):  # the default, auto, runs an .onnx file with onnxruntime
+        assert main(["segment", str(tmp_path / "scan.npy"), "--model", str(onnx_path), *backend,
+                     "--out", str(out)]) == 0
+        assert np.array_equal(np.load(out / "labels.npy"), from_onnx)
 
 
 def test_loading_and_segmenting_leave_torch_threads_alone(rule_model, boxes):

@@ -38,8 +38,8 @@ def test_a_call_runs_on_the_default_threads_and_restores_the_callers(tmp_path, m
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
-        default = segment.Segmenter.load(model)
-        explicit = segment.Segmenter.load(model, num_threads=1)
+        default = segment.Segmenter.load(model, backend="torch")
+        explicit = segment.Segmenter.load(model, backend="torch", num_threads=1)
         assert np.array_equal(default(scene.points), scene.labels)
         assert np.array_equal(explicit(scene.points), scene.labels)
         assert seen == [3, 1] and torch.get_num_threads() == 2

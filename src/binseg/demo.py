@@ -41,7 +41,7 @@ def score_against_truth(labels: np.ndarray, truth: np.ndarray) -> tuple[np.ndarr
     return confusion_matrix(np.asarray(labels).reshape(-1)[measured], truth[measured]), int(measured.sum())
 
 
-def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, backend: str = "torch",
+def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, backend: str = "auto",
              segmenter=None) -> dict:
     """Simulate, segment, score and write; returns the report's ground_truth record.
 
@@ -101,5 +101,5 @@ def register(subparsers) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     parser.add_argument("--seed", type=int, default=None, help="scene seed, 0 .. 2**32-1 (default: a fresh one)")
     parser.add_argument("--model", type=Path, default=None, help="model (default: the shipped model)")
-    parser.add_argument("--backend", choices=BACKENDS, default="torch")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto")
     parser.set_defaults(handler=_run_demo)

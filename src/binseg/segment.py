@@ -47,7 +47,7 @@ from binseg.types import PointCloud
 
 #: The model trained by `make model` and shipped inside the package.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
-BACKENDS = ("torch", "onnx")
+BACKENDS = ("auto", "torch", "onnx")
 
 __all__ = ["Segmenter", "Segmentation", "DEFAULT_MODEL", "BACKENDS", "default_num_threads"]
 
@@ -82,7 +82,7 @@ def _torch_threads(num_threads: int | None):
 class Segmenter:
     """A loaded model with its preprocessing: call it on points to get labels.
 
-    Build it with Segmenter.load(model=None | path, backend="torch" | "onnx").
+    Build it with Segmenter.load(model=None | path, backend="auto" | "torch" | "onnx").
     """
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
@@ -112,14 +112,17 @@ class Segmenter:
             warm_up_detection()
 
     @classmethod
-    def load(cls, model: str | os.PathLike | None = None, *, backend: str = "torch",
+    def load(cls, model: str | os.PathLike | None = None, *, backend: str = "auto",
              num_threads: int | None = None, pixel_size_rule: str | None = None,
              roi: tuple[float, float, float, float] | None = None, cell=None,
              localize: bool | None = None, decision_margin: float | None = None,
              track_bin: bool = True) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
-        backend : "torch", or "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory).
+        backend : "torch", "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory), or "auto" (the
+            default): onnx where onnxruntime is installed and the model runs there (not the patch-wise
+            baseline), else torch. Segmenter.backend says which. onnx is about 1.7x faster on the network
+            (README, Speed), and its labels agree with torch's on 99.95 % of points (tests/test_default_model.py).
         num_threads : CPU threads of the network (see the module docstring); None = default_num_threads().
         pixel_size_rule : override the model's rule ("auto" lets a larger bin use a coarser pixel size).
         roi : (x_min, x_max, y_min, y_max) metres: project only this box (e.g. the bin) instead of the
@@ -146,6 +149,7 @@ class Segmenter:
                                         "pass --model, or rebuild it with `make model`")
             raise FileNotFoundError(f"model file not found: {path}")
         if path.suffix.lower() == ".onnx":
+            backend = "onnx" if backend == "auto" else backend
             if backend != "onnx":
                 raise InputError(f"model {path} is an ONNX file; use --backend onnx, or pass the .pt checkpoint")
             from binseg.network.export import OnnxModel
@@ -166,7 +170,7 @@ class Segmenter:
                    localize=localize, decision_margin=decision_margin, track_bin=track_bin)
 
     @classmethod
-    def from_loaded(cls, loaded, *, backend: str = "torch", num_threads: int | None = None,
+    def from_loaded(cls, loaded, *, backend: str = "auto", num_threads: int | None = None,
                     pixel_size_rule: str | None = None,
                     roi: tuple[float, float, float, float] | None = None, cell=None,
                     localize: bool | None = None, decision_margin: float | None = None,
@@ -175,6 +179,8 @@ class Segmenter:
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
         path = loaded.path
+        if backend == "auto":
+            backend = _auto_backend(loaded)
         if getattr(loaded.model, "is_patchwise", False) and backend == "onnx":
             raise InputError(f"model {path} is the patch-wise baseline, which runs only with --backend torch")
         info = {"path": str(path) if path else None, "arch": loaded.arch, "hyper": loaded.hyper,
@@ -333,6 +339,17 @@ def add_decision_arguments(parser) -> None:
     parser.add_argument("--decision-margin", type=float, default=None, metavar="LOGITS",
                         help="call a pixel workpiece where its logit exceeds the background's by more than this "
                              "(default: the margin the model was calibrated with by `binseg calibrate`, else 0)")
+
+
+def _auto_backend(loaded) -> str:
+    """onnx where onnxruntime is installed and the model runs there (everything but the patch-wise baseline)."""
+    if getattr(loaded.model, "is_patchwise", False):
+        return "torch"
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "torch"
+    return "onnx"
 
 
 def _check_options(backend: str, num_threads: int | None) -> None:
@@ -558,8 +575,9 @@ def register(subparsers) -> None:
                              "with the workpiece points only, to this ROS 2 MCAP file")
     parser.add_argument("--model", type=Path, default=None, help="binseg checkpoint .pt or exported .onnx "
                                                                  "(default: the shipped model)")
-    parser.add_argument("--backend", choices=BACKENDS, default="torch",
-                        help="inference engine (onnx = onnxruntime on the CPU)")
+    parser.add_argument("--backend", choices=BACKENDS, default="auto",
+                        help="inference engine: onnx = onnxruntime on the CPU, auto (default) = onnx where it is "
+                             "installed and runs the model, else torch")
     parser.add_argument("--pixel-size-auto", action="store_true",
                         help="let a bin larger than the model's frame use a coarser listed pixel size")
     add_roi_argument(parser)

@@ -53,7 +53,7 @@ def register(subparsers) -> None:
                     "point_mean_iou, ms_per_scan, per scan), REPORT.md and REPORT_worst/*.png overlays.")
     parser.add_argument("--model", type=Path, required=True,
                         help="checkpoint written by `binseg train` (best.pt), or an exported .onnx with --backend onnx")
-    parser.add_argument("--backend", choices=BACKENDS, default="torch",
+    parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="inference engine, as for `binseg segment` (onnx = onnxruntime on the CPU)")
     parser.add_argument("--data", type=Path, nargs="+", required=True, help="dataset folders with labels")
     parser.add_argument("--out", type=Path, required=True, help="report path stem: writes OUT.json, OUT.md, OUT_worst/")

@@ -33,7 +33,7 @@ def _error_picture(filled: np.ndarray, truth: np.ndarray, prediction: np.ndarray
 def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: bool = True) -> tuple[dict, list]:
     """Evaluate a model on labelled dataset folders.
 
-    model : a binseg.segment.Segmenter, or a LoadedModel (run with the torch backend).
+    model : a binseg.segment.Segmenter, or a LoadedModel (run with the default backend, as `segment` runs it).
     Returns (report, worst): report is JSON-ready (overall metrics, per_scan list, timings); worst is a list of
     (scan key, mean IoU, (rows, cols, 3) uint8 picture: truth | prediction | errors) for the num_worst scans
     with the lowest point-level mean IoU.
