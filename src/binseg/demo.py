@@ -64,7 +64,9 @@ def run_demo(*, out: Path, seed: int | None = None, model: Path | None = None, b
     print(f"simulated a randomized scene ({bin_name}) with "
           f"{scan.meta.get('num_dropped', scan.meta.get('num_parts'))} x '{workpiece}' (seed {seed}) in "
           f"{simulate_s:.1f} s")
-    segmenter.segment(scan.points)  # warm-up: the first call pays one-off allocations
+    # Warm-up: the first call pays one-off allocations. It leaves the tracked bin alone, so the call shown
+    # detects the bin, as a cell's first scan does.
+    segmenter.segment(scan.points, track=False)
     result = segmenter.segment(scan.points)
     confusion, num_measured = score_against_truth(result.labels, scan.labels)
     iou = iou_per_class(confusion)
