@@ -49,8 +49,7 @@ def main() -> None:
     total = np.zeros((2, 2), dtype=np.int64)
     per_scan = []
     if args.track:
-        segmenter.segment(scans[0].points)  # warm-up, then the tracked bin is dropped: the first scan detects
-        segmenter.forget_bin()
+        segmenter.segment(scans[0].points, track=False)  # warm-up that keeps no bin: the first scan detects
     for scan in scans:
         if not args.track:
             segmenter.segment(scan.points)  # warm-up: the figure below is steady state

@@ -55,7 +55,7 @@ def test_a_rim_mostly_unseen_is_detected_afresh(signature):
 def test_the_band_lies_outside_the_interior_within_its_width(signature):
     from binseg.localization.track import BAND_WIDTH
 
-    rows, cols = np.divmod(signature.cells, signature.grid.shape[1])  # cell centres (grid origin = cell 0)
+    rows, cols = signature.rows, signature.cols  # cell centres (grid origin = cell 0)
     x = signature.grid.origin_xy[0] + cols * signature.grid.pixel_size
     y = signature.grid.origin_xy[1] + rows * signature.grid.pixel_size
     # The scene's interior outline at rim level is the box (+-0.28, +-0.18) with rounded corners.

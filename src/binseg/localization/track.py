@@ -57,13 +57,14 @@ class BinSignature:
     """The band of cells that identifies a detected bin.
 
     grid : the band's grid (TRACK_PIXEL cells over the interior outline + BAND_WIDTH).
-    cells : (K,) flat cell indices of the band cells measured when the bin was detected.
+    rows, cols : (K,) the band cells measured when the bin was detected.
     heights : (K,) float32 their highest z, metres.
     sectors : (K,) int sector of each cell (0..NUM_SECTORS-1).
     """
 
     grid: Grid
-    cells: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
     heights: np.ndarray
     sectors: np.ndarray
 
@@ -119,17 +120,17 @@ def bin_signature(points: np.ndarray, detection, *, pixel: float = TRACK_PIXEL,
     cells, sectors = _band_cells(polygon, grid, band)
     heights = cloud_to_depth(np.asarray(points).reshape(-1, 3), grid).depth.ravel()[cells]
     measured = np.isfinite(heights)
-    cells, heights, sectors = cells[measured], heights[measured], sectors[measured]
-    if len(_judged(sectors)) < MIN_SECTORS:
+    rows, cols = np.divmod(cells[measured], grid.shape[1])
+    if len(_judged(sectors[measured])) < MIN_SECTORS:
         return None
-    return BinSignature(grid=grid, cells=cells, heights=heights.astype(np.float32), sectors=sectors)
+    return BinSignature(grid=grid, rows=rows, cols=cols, heights=heights[measured].astype(np.float32),
+                        sectors=sectors[measured])
 
 
 def _sector_differences(signature: BinSignature, depth: np.ndarray, row_shift: int = 0, col_shift: int = 0):
     """(mean capped height difference (NUM_SECTORS,), number of cells compared (NUM_SECTORS,)) with the new
     scan's band sampled shifted by (row_shift, col_shift) cells."""
-    rows, cols = np.divmod(signature.cells, signature.grid.shape[1])
-    rows, cols = rows + row_shift, cols + col_shift
+    rows, cols = signature.rows + row_shift, signature.cols + col_shift
     inside = (rows >= 0) & (rows < depth.shape[0]) & (cols >= 0) & (cols < depth.shape[1])
     heights = np.full(len(rows), np.nan, np.float32)
     heights[inside] = depth[rows[inside], cols[inside]]
