@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # hard | evaluate | all (= uncropped, floor, flat, hard, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # binview | evaluate | all (= uncropped, floor, flat, hard, binview, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -35,7 +35,7 @@ fi
 
 if [[ $STEP == train ]]; then
   # Stage 1: the bins as simulated (cropped to the bin), plain augmentation, 40 minutes.
-  "$BINSEG" train "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
+  "$BINSEG" train --view whole "$DATA"/train/* --out "$DATA/run" --arch unet --base-channels 8 \
     --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context --gain 0 --tilt 0 \
     --epochs "${EPOCHS:-300}" --max-minutes "${MINUTES:-40}" --batch-size 12 --lr 2e-3 --seed 0 --no-progress
   mkdir -p src/binseg/models
@@ -69,10 +69,10 @@ if [[ $STEP == randomized ]]; then
       --seed $((980 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
   done
   simulate_box_data
-  "$BINSEG" train "$DATA"/rand/train/* --out "$DATA/rand/run" --init-from "$DATA/run/best.pt" --arch unet \
+  "$BINSEG" train --view whole "$DATA"/rand/train/* --out "$DATA/rand/run" --init-from "$DATA/run/best.pt" --arch unet \
     --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context \
     --batch-size 12 --lr 1e-3 --max-minutes "${MINUTES3:-40}" --seed 0 --no-progress
-  "$BINSEG" train "$DATA"/rand/train/* "$DATA"/rand/box/* --out "$DATA/rand/run2" --init-from "$DATA/rand/run/best.pt" \
+  "$BINSEG" train --view whole "$DATA"/rand/train/* "$DATA"/rand/box/* --out "$DATA/rand/run2" --init-from "$DATA/rand/run/best.pt" \
     --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 --no-context \
     --batch-size 12 --lr 5e-4 --max-minutes "${MINUTES4:-22}" --seed 1 --no-progress
   cp "$DATA/rand/run2/best.pt" src/binseg/models/default.pt
@@ -99,7 +99,7 @@ if [[ $STEP == uncropped || $STEP == all ]]; then
     "$BINSEG" simulate --out "$DATA/unseen/$i-$1-$2" --bin "$1" --workpiece "$2" --seed $((950 + i)) --scans 10 \
       --noise phoxi --crop-to-bin --workers "$WORKERS" --no-pictures
   done
-  "$BINSEG" train "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/u/run" --height-input "$HEIGHT_INPUT" \
+  "$BINSEG" train --view whole "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/u/run" --height-input "$HEIGHT_INPUT" \
     --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 \
     --gain 0 --tilt 0.1 --batch-size 12 --lr 2e-3 --max-minutes "${MINUTES5:-120}" --seed 0 --no-progress
   mkdir -p src/binseg/models
@@ -130,9 +130,9 @@ if [[ $STEP == floor || $STEP == all ]]; then
   done
   FLOOR_ARGS=(--height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2
               --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
-  "$BINSEG" train "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/floor/run" --init-from "$DATA/stage4.pt" \
+  "$BINSEG" train --view whole "$DATA"/u/train/* "$DATA"/rand/box/* --out "$DATA/floor/run" --init-from "$DATA/stage4.pt" \
     "${FLOOR_ARGS[@]}" --lr 1e-3 --max-minutes "${MINUTES6:-25}" --seed 2
-  "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* --out "$DATA/floor/run2" \
+  "$BINSEG" train --view whole "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/rand/box/* --out "$DATA/floor/run2" \
     --init-from "$DATA/floor/run/best.pt" "${FLOOR_ARGS[@]}" --lr 5e-4 --max-minutes "${MINUTES7:-70}" --seed 3
   # --init-from carries stage 4's recommendation to localize the bin into the new model. The decision margin is
   # measured on pass 2's own validation scans (found again in the same datasets, docs/MODEL.md).
@@ -154,7 +154,7 @@ if [[ $STEP == flat || $STEP == all ]]; then
   done
   FLOOR_ARGS=(--height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2
               --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
-  "$BINSEG" train "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* --out "$DATA/floor/run3" \
+  "$BINSEG" train --view whole "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* --out "$DATA/floor/run3" \
     --init-from "$DATA/floor/run2/best.pt" "${FLOOR_ARGS[@]}" --lr 3e-4 --max-minutes "${MINUTES8:-75}" --seed 4
   "$BINSEG" calibrate --model "$DATA/floor/run3/best.pt" --no-progress --out "$DATA/stage6_cal.pt" \
     --data "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/*
@@ -182,7 +182,7 @@ if [[ $STEP == hard || $STEP == all ]]; then
   done
   CHANNELS=$INPUT_CHANNELS
   HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
-  "$BINSEG" train "${HARD_DATA[@]}" \
+  "$BINSEG" train --view whole "${HARD_DATA[@]}" \
     --out "$DATA/s7/${CHANNELS//,/_}" --init-from "$DATA/stage6_cal.pt" --input-channels "$CHANNELS" \
     --height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
     --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 3e-4 --seed 5 \
@@ -193,10 +193,22 @@ if [[ $STEP == hard || $STEP == all ]]; then
   if [[ $CHANNELS == height,slope ]]; then cp "$DATA/stage7_height_slope.pt" src/binseg/models/default.pt; fi
 fi
 
+# Stage 8 (session 2026-12-18 #5, docs/MODEL.md): stage 7 trained on frames framed as `segment` frames each scan
+# (--view bin: the located bin's roi and floor, the loss on its interior only), where every earlier stage saw
+# the whole view (4-10 mm pixels where segment uses 2-4 mm, and the walls, table and robot around the bin).
+if [[ $STEP == binview || $STEP == all ]]; then
+  HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
+  "$BINSEG" train --view bin "${HARD_DATA[@]}" --out "$DATA/s8/bin" --init-from "$DATA/stage7_height_slope.pt" \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 3e-4 --seed 5 \
+    --max-minutes "${MINUTES10:-80}" --num-threads 2
+  "$BINSEG" calibrate --model "$DATA/s8/bin/best.pt" --no-progress --out "$DATA/stage8_bin.pt" --data "${HARD_DATA[@]}"
+  cp "$DATA/stage8_bin.pt" src/binseg/models/default.pt
+fi
+
 if [[ $STEP == finetune ]]; then
   # Stage 2 (not shipped, see docs/MODEL.md): fine-tune for real scans: floor around the bin, tilted bins,
   # other height spreads. Better on unseen parts and the real PhoXi scans, 1.1 points worse on the test set.
-  "$BINSEG" train "$DATA"/train/* --out "$DATA/run2" --arch unet --base-channels 8 --init-from "$DATA/run/best.pt" \
+  "$BINSEG" train --view whole "$DATA"/train/* --out "$DATA/run2" --arch unet --base-channels 8 --init-from "$DATA/run/best.pt" \
     --frame-size 256 --pixel-size 2 --pixel-size-rule auto --crop-size 160 \
     --epochs "${EPOCHS:-300}" --max-minutes "${MINUTES2:-30}" --batch-size 12 --lr 5e-4 --seed 1 --no-progress
 fi

@@ -225,6 +225,22 @@ def test_short_training_run_beats_a_constant_predictor(toy_data, tmp_path):
     loaded = load_checkpoint(best)
     assert loaded.preprocess == PREPROCESS and loaded.meta["training"]["train"]["num_scans"] == 27
     assert loaded.meta["best_val_loss"] < 0.69  # below the loss of a 50/50 guess, ln 2
+    # best.pt is calibrated on the 3 validation scans: its margin is the table's best, and the table's figures
+    # are what segment gives at each margin (pooled point confusion of the labelled points, computed here).
+    from binseg.evaluation.metrics import point_truth
+    from binseg.segment import Segmenter
+
+    calibration = loaded.meta["calibration"]
+    val_keys = loaded.meta["training"]["val_scans"]
+    assert calibration["num_scans"] == len(val_keys) == 3
+    table = {row["margin"]: row["point_mean_iou"] for row in calibration["table"]}
+    assert loaded.meta["decision_margin"] == max(table, key=lambda m: (table[m], -m))
+    val_scans = [source.read() for source in frames.list_scan_sources([toy_data[0]]) if source.key in val_keys]
+    for margin in (0.0, loaded.meta["decision_margin"]):
+        segmenter = Segmenter.from_loaded(loaded, backend="torch", decision_margin=margin, track_bin=False)
+        pooled = sum(confusion_matrix(segmenter.segment(scan.points).labels.reshape(-1),
+                                      point_truth(scan.to_cloud())) for scan in val_scans)
+        assert mean_iou(pooled) == pytest.approx(table[margin], abs=1e-5)
     test_frames = frames.prepare_frames(frames.list_scan_sources([toy_data[1]]), PREPROCESS,
                                         tmp_path / "cache", progress=False)
     confusion, constant = np.zeros((2, 2), np.int64), np.zeros((2, 2), np.int64)
@@ -489,3 +505,57 @@ def test_floor_input_frames_are_built_on_the_floor_segment_would_locate(tmp_path
     with np.load(frames.prepare_frame(flat, config, tmp_path / "cache")) as archive:
         is_grid = archive["is_grid"]
         np.testing.assert_allclose(archive["frame"][is_grid], 0.0, atol=1e-3)  # the table is its own floor
+
+
+def test_bin_view_frames_a_scan_as_segment_does_and_ignores_what_segment_makes_background(tmp_path):
+    """view="bin": the cached frame is the network input segment builds for the scan (the located bin's roi and
+    floor), and the loss sees only the pixels segment lets the network decide: inside the located interior."""
+    import cv2
+
+    from binseg.localization import locate_bin
+    from binseg.localization.scenes import make_tote_scene, random_tote_scene
+    from binseg.pipeline import segment_cloud
+    from binseg.types import PointCloud
+
+    points = make_tote_scene(random_tote_scene(3, num_parts=6))
+    labels = np.ones(len(points), np.uint8)  # everything workpiece: what stays labelled shows the view's choice
+    write_dataset_info(tmp_path, {"name": "tote"})
+    write_scan(tmp_path, 0, Scan(points=points, labels=labels, meta={}))
+    (source,) = frames.list_scan_sources([tmp_path])
+    config = PreprocessConfig(frame_size=256, pixel_size=0.002, pixel_size_rule="auto", fill_kernel=3,
+                              height_input="floor")
+    located = locate_bin(points)
+    assert located is not None
+    seen = segment_cloud(PointCloud(points), lambda batch: np.zeros((1, 2, 256, 256), np.float32), config,
+                         region=located).prepared
+    with np.load(frames.prepare_frame(source, config, tmp_path / "cache", view="bin")) as archive:
+        np.testing.assert_array_equal(archive["frame"], seen.network_input)
+        np.testing.assert_array_equal(archive["is_grid"], seen.is_grid)
+        frame_labels = archive["labels"]
+        assert float(archive["pixel_size"]) == seen.depth_map.grid.pixel_size
+    # By hand: each frame pixel's cell centre against the located outline (cv2's signed distance, in pixels).
+    xs, ys = seen.depth_map.grid.cell_centres()
+    pixel = seen.depth_map.grid.pixel_size
+    polygon = (located.inner_polygon_xy / pixel).astype(np.float32).reshape(-1, 1, 2)
+    centres = np.stack(np.meshgrid(xs / pixel, ys / pixel), axis=-1)
+    depth = np.array([[cv2.pointPolygonTest(polygon, (float(x), float(y)), True) for x, y in row] for row in centres])
+    inside = seen.framing.to_frame(depth, fill_value=-1e9)
+    labelled = frame_labels != IGNORE
+    # Nothing beyond the outline is in the loss; a filled hole takes its neighbours' label, so the edge blurs
+    # by a pixel or two.
+    assert labelled.any() and (inside[labelled] > -3).all()
+    deep_inside = (inside > 2) & seen.is_grid
+    assert labelled[deep_inside].mean() > 0.95  # and the interior is (a few unmeasured cells aside)
+    # The whole view keeps the labels around the bin, and has its own cache entry.
+    with np.load(frames.prepare_frame(source, config, tmp_path / "cache", view="whole")) as archive:
+        assert (archive["labels"] != IGNORE).sum() > labelled.sum()
+    with pytest.raises(InputError, match="view must be one of bin, whole"):
+        frames.prepare_frame(source, config, tmp_path / "cache", view="room")
+    # No bin in view (a flat table): the whole view, as segment frames it.
+    table = np.column_stack([np.random.default_rng(0).uniform(0, 0.3, (3000, 2)), np.full(3000, 0.4)])
+    write_dataset_info(tmp_path / "flat", {"name": "flat"})
+    write_scan(tmp_path / "flat", 0, Scan(points=table.astype(np.float32), labels=np.zeros(3000, np.uint8), meta={}))
+    (flat,) = frames.list_scan_sources([tmp_path / "flat"])
+    for view in ("bin", "whole"):
+        with np.load(frames.prepare_frame(flat, config, tmp_path / "cache", view=view)) as archive:
+            assert (archive["labels"] == 0).sum() > 1000, view

@@ -136,23 +136,29 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "binseg" / "frames"
 
 
-def cache_key(source: ScanSource, config: PreprocessConfig) -> str:
+#: What a training frame shows: "bin", as `segment` frames the scan (the bin located in it: its roi, its floor,
+#: the loss on its interior only); "whole", the whole view (too wide: the simulated bin's roi + WIDE_VIEW_MARGIN).
+VIEWS = ("bin", "whole")
+
+
+def cache_key(source: ScanSource, config: PreprocessConfig, view: str = "whole") -> str:
     # The cached frame is the height channel; the slope is computed per sample after augmentation, so both
     # arms of a with/without-slope comparison share one cache.
     preprocess = config.to_json()
     preprocess.pop("input_channels", None)
-    record = json.dumps({"version": CACHE_VERSION, "scan": source.identity, "preprocess": preprocess},
-                        sort_keys=True)
-    return hashlib.sha256(record.encode()).hexdigest()[:32]
+    record = {"version": CACHE_VERSION, "scan": source.identity, "preprocess": preprocess}
+    if view != "whole":  # "whole" keeps the keys of caches written before views existed
+        record["view"] = view
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:32]
 
 
-def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path) -> Path:
+def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path, *, view: str = "whole") -> Path:
     """The cached npz (frame (s, s) float32, labels (s, s) uint8, is_grid (s, s) bool, padding_value () float32:
     the frame's value on padding; pixel_size and scale_m () float64: the grid's metres per pixel and the frame's
-    metres per unit, which the slope channel needs) of one scan."""
-    from binseg.pipeline import preprocess
-
-    path = Path(cache_dir) / f"{cache_key(source, config)}.npz"
+    metres per unit, which the slope channel needs) of one scan, framed as view says (VIEWS)."""
+    if view not in VIEWS:
+        raise InputError(f"training view must be one of {', '.join(VIEWS)}, got {view!r}")
+    path = Path(cache_dir) / f"{cache_key(source, config, view)}.npz"
     if path.is_file():
         validity = _frame_file_validity(path, config.frame_size)
         if validity == "valid" or (validity == "without scales" and config.input_channels == ("height",)):
@@ -169,14 +175,9 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
     if scan.labels is None:
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
                          "(simulated, auto-labelled or corrected)")
-    floor_plane = located_floor(scan) if config.height_input == "floor" else None
-    try:
-        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
-    except FrameFitError:
-        if layout.bin_roi(scan.meta) is None:
-            raise
-        scan = layout.crop_to_roi(scan, margin=WIDE_VIEW_MARGIN, roi=layout.bin_roi(scan.meta))
-        prepared = preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
+    prepared = _preprocess_bin_view(scan, config) if view == "bin" else None
+    if prepared is None:
+        prepared = _preprocess_whole_view(scan, config)
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
@@ -184,6 +185,45 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path)
                      pixel_size=np.float64(prepared.depth_map.grid.pixel_size),
                      scale_m=np.float64(prepared.height_reference["scale_m"]))
     return path
+
+
+def _preprocess_whole_view(scan: layout.Scan, config: PreprocessConfig):
+    from binseg.pipeline import preprocess
+
+    floor_plane = located_floor(scan) if config.height_input == "floor" else None
+    try:
+        return preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
+    except FrameFitError:
+        if layout.bin_roi(scan.meta) is None:
+            raise
+        scan = layout.crop_to_roi(scan, margin=WIDE_VIEW_MARGIN, roi=layout.bin_roi(scan.meta))
+        return preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
+
+
+def _preprocess_bin_view(scan: layout.Scan, config: PreprocessConfig):
+    """The scan framed as `segment` frames it (binseg.pipeline.segment_cloud with the located bin as region):
+    the grid covers the located bin's roi, the heights are measured from its floor, and every point outside its
+    interior is IGNORE, since segment labels those background whatever the network says (training on them
+    taught the network that what is high or wide is background, the table and walls around the bin). None when
+    no bin is located or its roi does not fit the frame: segment then frames the whole view, and so does the
+    caller."""
+    from dataclasses import replace
+
+    from binseg.localization import locate_bin
+    from binseg.pipeline import preprocess
+
+    detection = locate_bin(scan.points)
+    if detection is None:
+        return None
+    labels = scan.flat_labels
+    if labels is not None:
+        outside = ~detection.interior_mask(scan.flat_points)
+        labels = np.where(outside, np.uint8(IGNORE), labels).astype(labels.dtype)
+    try:
+        return preprocess(PointCloud(scan.flat_points, labels=labels), replace(config, roi=tuple(detection.roi)),
+                          floor_plane=detection.floor_plane)
+    except FrameFitError:
+        return None
 
 
 def located_floor(scan) -> np.ndarray | None:
@@ -220,12 +260,12 @@ def _frame_file_validity(path: Path, frame_size: int) -> str:
 
 
 def prepare_frames(sources: list[ScanSource], config: PreprocessConfig, cache_dir: Path | None = None, *,
-                   progress: bool = True, description: str = "frames") -> list[Path]:
-    """Cached frames of all sources (computed once, with a progress bar)."""
+                   progress: bool = True, description: str = "frames", view: str = "whole") -> list[Path]:
+    """Cached frames of all sources (computed once, with a progress bar), framed as view says (VIEWS)."""
     from tqdm import tqdm
 
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    return [prepare_frame(source, config, cache_dir)
+    return [prepare_frame(source, config, cache_dir, view=view)
             for source in tqdm(sources, desc=f"preprocessing {description}", unit="scan", disable=not progress)]
 
 

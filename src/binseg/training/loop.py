@@ -61,12 +61,13 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         # The cell fixes what is shown (its roi) and what is background (all outside its interior).
         train_sources, val_sources, frame_preprocess = _restrict_to_cell(train_sources, val_sources, preprocess,
                                                                          config.cell)
-    elif config.context:
+    elif config.context and config.view == "whole":
         train_sources = frames.vary_context(train_sources, seed=config.seed)
+    view = "whole" if config.cell is not None else config.view  # a cell fixes the frame and the interior itself
     train_paths = frames.prepare_frames(train_sources, frame_preprocess, config.cache_dir, progress=config.progress,
-                                        description="training scans")
+                                        description="training scans", view=view)
     val_paths = frames.prepare_frames(val_sources, frame_preprocess, config.cache_dir, progress=config.progress,
-                                      description="validation scans")
+                                      description="validation scans", view=view)
     padding_label = padding_label_of(config)
     channels = preprocess.input_channels
     train_set = frames.FrameDataset(train_paths, augmentation=augmentation_of(config), crop_size=config.crop_size,
@@ -218,11 +219,30 @@ def _export_run(trainer, saver, out: Path, module, config: TrainConfig, hyper: d
     best = _export_lightning_checkpoint(Path(saver.best_model_path), out / "best.pt", module, hyper, preprocess,
                                         meta)
     _export_lightning_checkpoint(Path(saver.last_model_path), out / "last.pt", module, hyper, preprocess, meta)
+    margin = _calibrate_best(best, val_sources, config) if config.calibrate else None
     from binseg.io.atomic import atomic_write_json
 
     atomic_write_json(out / "train.json", {"preprocess": preprocess.to_json(), "arch": config.arch,
-                                           "hyper": hyper, **meta["training"], "best": str(best)})
+                                           "hyper": hyper, **meta["training"], "best": str(best),
+                                           "decision_margin": margin})
     return best
+
+
+def _calibrate_best(best: Path, val_sources, config: TrainConfig) -> float:
+    """best.pt with the decision margin `binseg calibrate` measures on this run's validation scans (each segmented
+    as `segment` would, with the run's --cell), so that a model fresh from `train` is ready to ship."""
+    from binseg.evaluation.calibrate import calibrate_margin, write_calibrated
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.segment import Segmenter
+
+    loaded = load_checkpoint(best)
+    segmenter = Segmenter.from_loaded(loaded, backend="torch", num_threads=config.num_threads, cell=config.cell,
+                                      decision_margin=0.0, track_bin=False)
+    calibration = calibrate_margin(segmenter, val_sources, progress=config.progress)
+    write_calibrated(loaded, calibration, best)
+    log.info("best.pt calibrated on %d validation scans: decision margin %g", calibration.num_scans,
+             calibration.margin)
+    return calibration.margin
 
 
 def _export_lightning_checkpoint(ckpt: Path, target: Path, module, hyper: dict, preprocess: PreprocessConfig,

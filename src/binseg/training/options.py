@@ -55,7 +55,10 @@ class TrainConfig:
     crop_size : train on random crops of this side (a multiple of 32) of the frames; None = whole frames.
     augment : rotation, scaling (by up to +-scale), flips, depth noise and dropout (see training.dataset).
     gain, tilt : height augmentation (see training.dataset.Augmentation).
-    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS).
+    context : vary the floor shown around the bin in training scans (training.dataset.CONTEXT_MARGINS); view
+        "whole" only (a "bin" frame is what segment frames, the located bin).
+    view : training.dataset.VIEWS.
+    calibrate : best.pt gets the decision margin that `binseg calibrate` would measure on the validation scans.
     cell : a cell.json (binseg.localization): frames cover its roi, labels outside its interior are
         background; the checkpoint keeps the preprocessing without the roi (segment with --cell).
     max_minutes : stop after this wall time (the best checkpoint so far is kept).
@@ -98,11 +101,17 @@ class TrainConfig:
                           show_default=True, type=float)
     context: bool = _option(True, "data", "train on each scan's roi only (default: a quarter +15 cm of floor, a "
                             "quarter the whole view)", negate=True)
+    view: str = _option("bin", "data", "what a training frame shows: bin, as `segment` frames each scan (the "
+                        "bin located in it: its roi and floor, the loss on its interior only; the whole view where "
+                        "none is found); whole, the whole view (the frames of models before stage 8)",
+                        show_default=True, choices=("bin", "whole"))
     cell: Path | None = _option(None, "data", "cell.json from `binseg cell`: train on its roi, with every point "
                                 "outside its bin interior background (as `segment --cell` labels it; segment "
                                 "with the same --cell)", type=Path)
     padding_label: str = _option("ignore", "data", "the frame padding's label in the loss: ignore (left out) "
                                  "or background, as in the paper", show_default=True, choices=("ignore", "background"))
+    calibrate: bool = _option(True, "run", "keep best.pt's decision margin at 0 (argmax) instead of calibrating it on "
+                              "the validation scans as `binseg calibrate` does", negate=True)
     patch_pixels: int = _option(1024, "data", "pcnn: patches drawn per batch", show_default=True, type=int)
     max_minutes: float | None = _option(None, "optimisation", "stop after this wall time", type=float)
     cache_dir: Path | None = _option(None, "data", "frame cache (default ~/.cache/binseg/frames)", type=Path)
@@ -132,7 +141,8 @@ class TrainConfig:
 PAPER_TRAIN = {"arch": "fcn8s", "epochs": 350, "batch_size": 12, "learning_rate": 1e-5, "scheduler": "none",
                "loss": "class_mean", "padding_label": "background", "val_fraction": 0.1, "crop_size": None,
                "augment": True, "scale": 0.1, "noise_std": 0.0, "dropout": 0.0, "gain": 0.0, "tilt": 0.0,
-               "context": False, "max_minutes": None}
+               "context": False, "view": "whole", "calibrate": False,
+               "max_minutes": None}
 #: The paper's preprocessing: 800 x 800 frames, r = 1 mm with the 2r rule, blur-5 filling, standardization
 #: over the whole zero-padded frame.
 PAPER_PREPROCESS = PreprocessConfig(pixel_size=0.001, pixel_size_rule="paper", frame_size=800, fill_kernel=5,
