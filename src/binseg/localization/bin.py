@@ -135,15 +135,17 @@ def interior_mask(points: np.ndarray, polygon_xy: np.ndarray, floor_plane: np.nd
     size = np.ceil((polygon.max(axis=0) - low) / POLYGON_RASTER).astype(int) + 1
     raster = np.zeros((size[1], size[0]), dtype=np.uint8)
     cv2.fillPoly(raster, [np.round((polygon - low) / POLYGON_RASTER).astype(np.int32)], 1)
-    valid = finite_rows(flat)
+    # Indices rather than chained boolean masks: segment() asks this of every workpiece point of a scan, and
+    # each masked copy of the points cost as much as the test itself.
+    index = np.flatnonzero(finite_rows(flat))
+    finite = flat if len(index) == len(flat) else flat[index]
+    col = np.floor((finite[:, 0].astype(np.float64) - low[0]) / POLYGON_RASTER + 0.5)
+    row = np.floor((finite[:, 1].astype(np.float64) - low[1]) / POLYGON_RASTER + 0.5)
+    candidates = np.flatnonzero((col >= 0) & (col < size[0]) & (row >= 0) & (row < size[1]))
+    candidates = candidates[raster[row[candidates].astype(np.intp), col[candidates].astype(np.intp)] > 0]
+    candidates = candidates[plane_height(floor_plane, finite[candidates]) > -tolerance]
     mask = np.zeros(len(flat), dtype=bool)
-    xy = flat[valid, :2].astype(np.float64)
-    col = np.floor((xy[:, 0] - low[0]) / POLYGON_RASTER + 0.5).astype(np.int64)
-    row = np.floor((xy[:, 1] - low[1]) / POLYGON_RASTER + 0.5).astype(np.int64)
-    inside = (col >= 0) & (col < size[0]) & (row >= 0) & (row < size[1])
-    inside[inside] = raster[row[inside], col[inside]] > 0
-    inside[inside] = plane_height(floor_plane, flat[valid][inside]) > -tolerance
-    mask[np.flatnonzero(valid)] = inside
+    mask[index[candidates]] = True
     return mask.reshape(shape)
 
 
