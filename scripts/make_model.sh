@@ -201,7 +201,7 @@ if [[ $STEP == binview || $STEP == all ]]; then
   "$BINSEG" train --view bin "${HARD_DATA[@]}" --out "$DATA/s8/bin" --init-from "$DATA/stage7_height_slope.pt" \
     --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 3e-4 --seed 5 \
     --max-minutes "${MINUTES10:-80}" --num-threads 2
-  "$BINSEG" calibrate --model "$DATA/s8/bin/best.pt" --no-progress --out "$DATA/stage8_bin.pt" --data "${HARD_DATA[@]}"
+  cp "$DATA/s8/bin/best.pt" "$DATA/stage8_bin.pt"  # calibrated by train on its validation scans
   cp "$DATA/stage8_bin.pt" src/binseg/models/default.pt
 fi
 

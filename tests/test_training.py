@@ -237,7 +237,7 @@ def test_short_training_run_beats_a_constant_predictor(toy_data, tmp_path):
     assert loaded.meta["decision_margin"] == max(table, key=lambda m: (table[m], -m))
     val_scans = [source.read() for source in frames.list_scan_sources([toy_data[0]]) if source.key in val_keys]
     for margin in (0.0, loaded.meta["decision_margin"]):
-        segmenter = Segmenter.from_loaded(loaded, backend="torch", decision_margin=margin, track_bin=False)
+        segmenter = Segmenter.from_loaded(loaded, decision_margin=margin, track_bin=False)
         pooled = sum(confusion_matrix(segmenter.segment(scan.points).labels.reshape(-1),
                                       point_truth(scan.to_cloud())) for scan in val_scans)
         assert mean_iou(pooled) == pytest.approx(table[margin], abs=1e-5)

@@ -236,7 +236,7 @@ def _calibrate_best(best: Path, val_sources, config: TrainConfig) -> float:
     from binseg.segment import Segmenter
 
     loaded = load_checkpoint(best)
-    segmenter = Segmenter.from_loaded(loaded, backend="torch", num_threads=config.num_threads, cell=config.cell,
+    segmenter = Segmenter.from_loaded(loaded, num_threads=config.num_threads, cell=config.cell,
                                       decision_margin=0.0, track_bin=False)
     calibration = calibrate_margin(segmenter, val_sources, progress=config.progress)
     write_calibrated(loaded, calibration, best)
