@@ -89,9 +89,9 @@ def main() -> None:
                                      "--input-channels", ",".join(preprocess.input_channels),
                                      "--split-file", str(split), "--lr", str(args.lr), "--batch-size", "2",
                                      "--crop-size", "160", "--max-minutes", str(args.minutes), "--gain", "0",
-                                     "--tilt", "0.1", "--no-progress"], check=True)
+                                     "--tilt", "0.1", "--no-progress", "--no-calibrate"], check=True)
         # Localized as the given model recommends, and with its decision margin, before and after (a fine-tuned
-        # checkpoint carries the recommendation to localize but no margin: calibration is a separate step).
+        # checkpoint carries the recommendation to localize; --no-calibrate: the margin is the given model's).
         tuned = Segmenter.load(run / "best.pt", localize=shipped.localize, decision_margin=shipped.decision_margin,
                                track_bin=False)
         last = Segmenter.load(run / "last.pt", localize=shipped.localize, decision_margin=shipped.decision_margin,
