@@ -50,8 +50,11 @@ def _run_train(args) -> int:
     from binseg.network.checkpoint import load_checkpoint
 
     loaded = load_checkpoint(best)
+    calibration = loaded.meta.get("calibration")
+    margin = (f", decision margin {loaded.meta['decision_margin']:g} calibrated on {calibration['num_scans']} "
+              "validation scans") if calibration else ""
     print(f"best {loaded.arch} checkpoint (val loss {loaded.meta.get('best_val_loss', float('nan')):.4f}, "
-          f"epoch {loaded.meta.get('epoch')}) -> {best}")
+          f"epoch {loaded.meta.get('epoch')}{margin}) -> {best}")
     return 0
 
 
