@@ -1,0 +1,82 @@
+"""How much a model loses to bin detection: point mean IoU on randomized simulated scans with the bin it
+detects, and with the true bin (the scan's recorded bin_truth) given instead.
+
+    .venv/bin/python benchmarks/true_bin.py DATASET_GROUP [DATASET_GROUP ...] [--model M]
+
+DATASET_GROUP: a folder of binseg datasets (e.g. data/model/u/test: every DATASET/scans/NNNNNN inside). Each
+scan with a bin in its truth is segmented twice as `segment` would: with its own detection, and with
+region = the true interior (its rim outline, floor plane and a 2 cm roi margin). Prints pooled point mean
+IoU for both, and for the scans whose detection benchmarks/localization.py's judge accepts (floor within
+1 degree and 5 mm, outline within 1 cm on the rim the scan sees) and for the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: Margin of the true interior's roi, metres (a BinDetection's own roi has one too).
+TRUE_ROI_MARGIN = 0.02
+
+
+def true_region(truth: dict):
+    """A BinDetection of the true bin (binseg.simulation.truth.read_bin_truth layout)."""
+    from binseg.localization.bin import BinDetection
+
+    rim = np.asarray(truth["inner_rim_polygon_xy"], dtype=np.float64)
+    low, high = rim.min(axis=0) - TRUE_ROI_MARGIN, rim.max(axis=0) + TRUE_ROI_MARGIN
+    return BinDetection(kind="bin", floor_plane=np.asarray(truth["floor_plane"], dtype=np.float64),
+                        support_plane=None, inner_polygon_xy=rim,
+                        floor_polygon_xy=np.asarray(truth["inner_floor_polygon_xy"], dtype=np.float64),
+                        rim_z=float(truth["rim_z"]), floor_z=float(truth["floor_z"]),
+                        roi=(float(low[0]), float(high[0]), float(low[1]), float(high[1])))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("groups", type=Path, nargs="+", help="folders of datasets of randomized scans")
+    parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
+    args = parser.parse_args()
+    sys.path.insert(0, str(Path(__file__).parent))
+    from localization import judge
+
+    from binseg.evaluation.metrics import confusion_matrix, iou_per_class
+    from binseg.io.layout import read_scan
+    from binseg.segment import Segmenter
+    from binseg.simulation.truth import read_bin_truth
+
+    segmenter = Segmenter.load(args.model, track_bin=False)
+    totals = {name: np.zeros((2, 2), np.int64) for name in
+              ("detected", "true bin", "detected, detection right", "detected, detection wrong")}
+    counts = {"right": 0, "wrong": 0}
+    for group in args.groups:
+        for folder in sorted(group.glob("*/scans/*")):
+            if not (folder / "scan.json").is_file():
+                continue
+            scan = read_scan(folder)
+            if "bin_truth" not in scan.meta:
+                continue
+            truth = read_bin_truth(scan.meta)
+            if truth["kind"] != "bin":
+                continue
+            labels = scan.labels.reshape(-1)
+            detected = segmenter.segment(scan.points)
+            right = detected.region is not None and judge(detected.region, truth, scan.points)[0]
+            confusion = confusion_matrix(detected.labels.reshape(-1), labels)
+            totals["detected"] += confusion
+            totals["detected, detection right" if right else "detected, detection wrong"] += confusion
+            counts["right" if right else "wrong"] += 1
+            given = segmenter.segment(scan.points, region=true_region(truth))
+            totals["true bin"] += confusion_matrix(given.labels.reshape(-1), labels)
+    print(f"model: {segmenter.info.get('path')}; {sum(counts.values())} scans with a bin "
+          f"({counts['right']} detected right, {counts['wrong']} not)\n")
+    print("| bin | pooled point mean IoU |\n| --- | ---: |")
+    for name, total in totals.items():
+        print(f"| {name} | {np.mean(iou_per_class(total)):.2%} |")
+
+
+if __name__ == "__main__":
+    main()
