@@ -559,3 +559,25 @@ def test_bin_view_frames_a_scan_as_segment_does_and_ignores_what_segment_makes_b
     for view in ("bin", "whole"):
         with np.load(frames.prepare_frame(flat, config, tmp_path / "cache", view=view)) as archive:
             assert (archive["labels"] == 0).sum() > 1000, view
+
+
+def test_last_checkpoint_is_the_last_epoch_even_when_the_best_is_earlier(toy_data, tmp_path):
+    """last.pt / last.ckpt (what --resume continues from) hold the last epoch run, best.pt the epoch of the lowest
+    logged validation loss. A learning rate far too high for the toy run (0.1) makes its last epoch worse than
+    its best (the logged losses: 739, 10.5, 0.97, 0.66, 3.1); Lightning's save_last alone copies only the best."""
+    import csv
+
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.training import train
+    from binseg.training.loop import _read_lightning_checkpoint
+
+    out = tmp_path / "run"
+    train(data=[toy_data[0]], out=out, preprocess=PREPROCESS, arch="unet", hyper={"base_channels": 8, "levels": 3},
+          epochs=5, batch_size=6, learning_rate=0.1, cache_dir=tmp_path / "cache", progress=False, calibrate=False)
+    with open(next((out / "logs").rglob("metrics.csv"))) as handle:
+        val_losses = [float(row["val_loss"]) for row in csv.DictReader(handle) if row.get("val_loss")]
+    assert len(val_losses) == 5
+    best_epoch = int(np.argmin(val_losses))
+    assert load_checkpoint(out / "best.pt").meta["epoch"] == best_epoch
+    assert load_checkpoint(out / "last.pt").meta["epoch"] == 4
+    assert _read_lightning_checkpoint(out / "checkpoints" / "last.ckpt")["epoch"] == 4

@@ -112,12 +112,17 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         # Refused here with a clear message when it is not plain data; Lightning then reads it weights-only too.
         _read_lightning_checkpoint(resume_from)
     saver = L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val_loss",
-                                                mode="min", save_top_k=1, save_last=True)
+                                                mode="min", save_top_k=1)
+    # last.ckpt of every epoch, which --resume continues from: Lightning's save_last writes it only when the
+    # monitored checkpoint is saved too, so it stayed at the best epoch (and a resumed run lost every epoch
+    # after it).
+    latest = L.pytorch.callbacks.ModelCheckpoint(dirpath=checkpoints, filename="last", monitor=None, save_top_k=1,
+                                                 every_n_epochs=1, enable_version_counter=False)
     trainer = L.Trainer(
         max_epochs=config.epochs, max_time={"minutes": config.max_minutes} if config.max_minutes else None,
         accelerator=config.accelerator, devices=config.devices, num_nodes=config.num_nodes,
         strategy=config.strategy, logger=_loggers(out), enable_progress_bar=config.progress,
-        callbacks=[saver, _EpochCallback(train_set, out / "curves.png")],
+        callbacks=[saver, latest, _EpochCallback(train_set, out / "curves.png")],
         log_every_n_steps=max(1, min(50, len(train_loader))), num_sanity_val_steps=0,
         enable_model_summary=False)
     try:
@@ -136,8 +141,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         trainer.strategy.barrier("binseg-export")
         return None
     try:
-        return _export_run(trainer, saver, out, module, config, hyper, preprocess, train_sources, val_sources,
-                           started, inherited_meta)
+        return _export_run(trainer, saver, latest, out, module, config, hyper, preprocess, train_sources,
+                           val_sources, started, inherited_meta)
     finally:
         trainer.strategy.barrier("binseg-export")
 
@@ -201,8 +206,8 @@ def padding_label_of(config: TrainConfig) -> int:
     return BACKGROUND if config.padding_label == "background" else IGNORE
 
 
-def _export_run(trainer, saver, out: Path, module, config: TrainConfig, hyper: dict, preprocess: PreprocessConfig,
-                train_sources, val_sources, started: float, inherited_meta: dict) -> Path:
+def _export_run(trainer, saver, latest, out: Path, module, config: TrainConfig, hyper: dict,
+                preprocess: PreprocessConfig, train_sources, val_sources, started: float, inherited_meta: dict) -> Path:
     """best.pt, last.pt and train.json from the checkpoints this run's ModelCheckpoint wrote; inherited_meta
     (what the --init-from model recommends) joins their meta."""
     from binseg.training import dataset as frames
@@ -218,7 +223,7 @@ def _export_run(trainer, saver, out: Path, module, config: TrainConfig, hyper: d
                          f"--max-minutes (got {config.max_minutes})")
     best = _export_lightning_checkpoint(Path(saver.best_model_path), out / "best.pt", module, hyper, preprocess,
                                         meta)
-    _export_lightning_checkpoint(Path(saver.last_model_path), out / "last.pt", module, hyper, preprocess, meta)
+    _export_lightning_checkpoint(Path(latest.best_model_path), out / "last.pt", module, hyper, preprocess, meta)
     margin = _calibrate_best(best, val_sources, config) if config.calibrate else None
     from binseg.io.atomic import atomic_write_json
 
