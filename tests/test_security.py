@@ -78,7 +78,7 @@ def test_a_planted_best_ckpt_is_never_run(toy_data, tmp_path):
     # Resuming restores ModelCheckpoint's state, which names best.ckpt; a best score of -1 (no cross-entropy is
     # that low) keeps the extra epoch from replacing it, so the export must read the planted file.
     last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
-    (state,) = [v for k, v in last["callbacks"].items() if "ModelCheckpoint" in k]
+    (state,) = [v for k, v in last["callbacks"].items() if "ModelCheckpoint" in k and "val_loss" in k]  # the best's
     state["best_model_score"] = state["kth_value"] = torch.tensor(-1.0)
     state["best_k_models"] = {path: torch.tensor(-1.0) for path in state["best_k_models"]}
     torch.save(last, run / "checkpoints" / "last.ckpt")
