@@ -280,7 +280,7 @@ def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
                     preprocess=PREPROCESS)
     options = dict(data=[toy_data[0]], preprocess=PREPROCESS, cache_dir=tmp_path / "c", progress=False,
                    epochs=1, batch_size=8, learning_rate=1e-12, init_from=tmp_path / "start.pt",
-                   augment=False, context=False)
+                   augment=False, context=False, view="whole")  # whole: the recommendation comes from the start
     best = train(out=tmp_path / "run", hyper={"base_channels": 4, "levels": 2}, **options)
     trained = load_checkpoint(best).model.state_dict()
     for name, tensor in start.state_dict().items():
@@ -579,5 +579,6 @@ def test_last_checkpoint_is_the_last_epoch_even_when_the_best_is_earlier(toy_dat
     assert len(val_losses) == 5
     best_epoch = int(np.argmin(val_losses))
     assert load_checkpoint(out / "best.pt").meta["epoch"] == best_epoch
+    assert load_checkpoint(out / "best.pt").meta["localize"]  # trained on the located bin's frames (view bin)
     assert load_checkpoint(out / "last.pt").meta["epoch"] == 4
     assert _read_lightning_checkpoint(out / "checkpoints" / "last.ckpt")["epoch"] == 4

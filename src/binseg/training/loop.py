@@ -92,7 +92,8 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         from binseg.network.fcn8s import load_vgg16_backbone
 
         load_vgg16_backbone(module.model, config.pretrained_backbone)
-    inherited_meta = {}
+    # A model trained on the located bin's frames is to be used so: segment then frames each scan on its bin too.
+    inherited_meta = {"localize": True} if view == "bin" else {}
     if config.init_from is not None:
         from binseg.network.checkpoint import load_checkpoint
 
