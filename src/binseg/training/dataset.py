@@ -175,9 +175,10 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path,
     if scan.labels is None:
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
                          "(simulated, auto-labelled or corrected)")
-    prepared = _preprocess_bin_view(scan, config) if view == "bin" else None
+    detection = locate_bin_of(scan) if view == "bin" or config.height_input == "floor" else None
+    prepared = _preprocess_bin_view(scan, config, detection) if view == "bin" and detection is not None else None
     if prepared is None:
-        prepared = _preprocess_whole_view(scan, config)
+        prepared = _preprocess_whole_view(scan, config, None if detection is None else detection.floor_plane)
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
@@ -187,10 +188,11 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path,
     return path
 
 
-def _preprocess_whole_view(scan: layout.Scan, config: PreprocessConfig):
+def _preprocess_whole_view(scan: layout.Scan, config: PreprocessConfig, floor_plane: np.ndarray | None):
+    """The whole view (too wide for the frame: the simulated bin's roi + WIDE_VIEW_MARGIN), heights from
+    floor_plane for the "floor" input."""
     from binseg.pipeline import preprocess
 
-    floor_plane = located_floor(scan) if config.height_input == "floor" else None
     try:
         return preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
     except FrameFitError:
@@ -200,21 +202,16 @@ def _preprocess_whole_view(scan: layout.Scan, config: PreprocessConfig):
         return preprocess(PointCloud(scan.flat_points, labels=scan.flat_labels), config, floor_plane=floor_plane)
 
 
-def _preprocess_bin_view(scan: layout.Scan, config: PreprocessConfig):
-    """The scan framed as `segment` frames it (binseg.pipeline.segment_cloud with the located bin as region):
-    the grid covers the located bin's roi, the heights are measured from its floor, and every point outside its
+def _preprocess_bin_view(scan: layout.Scan, config: PreprocessConfig, detection):
+    """The scan framed as `segment` frames it (binseg.pipeline.segment_cloud with the located bin, `detection`, as
+    region): the grid covers the bin's roi, the heights are measured from its floor, and every point outside its
     interior is IGNORE, since segment labels those background whatever the network says (training on them
     taught the network that what is high or wide is background, the table and walls around the bin). None when
-    no bin is located or its roi does not fit the frame: segment then frames the whole view, and so does the
-    caller."""
+    its roi does not fit the frame: the caller frames the whole view then."""
     from dataclasses import replace
 
-    from binseg.localization import locate_bin
     from binseg.pipeline import preprocess
 
-    detection = locate_bin(scan.points)
-    if detection is None:
-        return None
     labels = scan.flat_labels
     if labels is not None:
         outside = ~detection.interior_mask(scan.flat_points)
@@ -226,13 +223,13 @@ def _preprocess_bin_view(scan: layout.Scan, config: PreprocessConfig):
         return None
 
 
-def located_floor(scan) -> np.ndarray | None:
-    """The bin floor plane that `segment` would locate in this scan (the same detector on the same points, so
-    that training sees the floor input as inference does, errors included), or None when no bin is found."""
+def locate_bin_of(scan):
+    """The bin that `segment` would locate in this scan (the same detector on the same points, so that training
+    sees the frame and the floor input as inference does, errors included), or None when no bin is found."""
     from binseg.localization import locate_bin
 
-    detection = locate_bin(scan.points)
-    return None if detection is None else detection.floor_plane
+    return locate_bin(scan.points)
+
 
 
 #: The arrays of a frame cache entry and their dtypes; _SCALES joined them with the slope channel (entries
