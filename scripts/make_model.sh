@@ -27,6 +27,12 @@ TEST=("paper_small plate_holes" "paper_large l_bracket" "euro_quarter washer" "e
       "lattice_box random" "dented_quarter slotted_plate")
 UNSEEN=("flat_tub gusset" "holed_quarter t_plate" "euro_quarter ring_screw" "flat_tub random")
 
+# Stages 7 and 8's data, in one order: calibration finds a run's validation scans again by that order. A function,
+# since the globs must expand after step hard has simulated u4.
+hard_data() {
+  HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
+}
+
 if [[ $STEP == data ]]; then
   for i in "${!TRAIN[@]}"; do set -- ${TRAIN[$i]}; simulate "train/$i-$1-$2" "$1" "$2" $((100 + i)) "$SCANS"; done
   for i in "${!TEST[@]}"; do set -- ${TEST[$i]}; simulate "test/$i-$1-$2" "$1" "$2" $((900 + i)) 10; done
@@ -181,7 +187,7 @@ if [[ $STEP == hard || $STEP == all ]]; then
       --seed $((400 + i)) --scans 12 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
   done
   CHANNELS=$INPUT_CHANNELS
-  HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
+  hard_data
   "$BINSEG" train --view whole "${HARD_DATA[@]}" \
     --out "$DATA/s7/${CHANNELS//,/_}" --init-from "$DATA/stage6_cal.pt" --input-channels "$CHANNELS" \
     --height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2 --pixel-size-rule auto \
@@ -197,7 +203,7 @@ fi
 # (--view bin: the located bin's roi and floor, the loss on its interior only), where every earlier stage saw
 # the whole view (4-10 mm pixels where segment uses 2-4 mm, and the walls, table and robot around the bin).
 if [[ $STEP == binview || $STEP == all ]]; then
-  HARD_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/u2/train/[0-9]* "$DATA"/u12/train/* "$DATA"/rand/box/*)
+  hard_data
   "$BINSEG" train --view bin "${HARD_DATA[@]}" --out "$DATA/s8/bin" --init-from "$DATA/stage7_height_slope.pt" \
     --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 3e-4 --seed 5 \
     --max-minutes "${MINUTES10:-80}" --num-threads 2
