@@ -39,6 +39,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("groups", type=Path, nargs="+", help="folders of datasets of randomized scans")
     parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
+    parser.add_argument("--per-scan", action="store_true",
+                        help="also a table of every scan: point mean IoU with each bin and the detection's errors")
     args = parser.parse_args()
     sys.path.insert(0, str(Path(__file__).parent))
     from localization import judge
@@ -52,6 +54,7 @@ def main() -> None:
     totals = {name: np.zeros((2, 2), np.int64) for name in
               ("detected", "true bin", "detected, detection right", "detected, detection wrong")}
     counts = {"right": 0, "wrong": 0}
+    rows = []
     for group in args.groups:
         for folder in sorted(group.glob("*/scans/*")):
             if not (folder / "scan.json").is_file():
@@ -64,18 +67,29 @@ def main() -> None:
                 continue
             labels = scan.labels.reshape(-1)
             detected = segmenter.segment(scan.points)
-            right = detected.region is not None and judge(detected.region, truth, scan.points)[0]
+            verdict = judge(detected.region, truth, scan.points) if detected.region is not None else None
+            right = verdict is not None and verdict[0]
             confusion = confusion_matrix(detected.labels.reshape(-1), labels)
             totals["detected"] += confusion
             totals["detected, detection right" if right else "detected, detection wrong"] += confusion
             counts["right" if right else "wrong"] += 1
             given = segmenter.segment(scan.points, region=true_region(truth))
-            totals["true bin"] += confusion_matrix(given.labels.reshape(-1), labels)
+            given_confusion = confusion_matrix(given.labels.reshape(-1), labels)
+            totals["true bin"] += given_confusion
+            rows.append((np.mean(iou_per_class(confusion)), np.mean(iou_per_class(given_confusion)),
+                         folder.relative_to(group.parent), verdict))
     print(f"model: {segmenter.info.get('path')}; {sum(counts.values())} scans with a bin "
           f"({counts['right']} detected right, {counts['wrong']} not)\n")
     print("| bin | pooled point mean IoU |\n| --- | ---: |")
     for name, total in totals.items():
         print(f"| {name} | {np.mean(iou_per_class(total)):.2%} |")
+    if args.per_scan:
+        print("\n| scan | detected bin | true bin | gain | kind, floor deg, floor mm, outline mm |\n"
+              "| --- | ---: | ---: | ---: | --- |")
+        for detected_iou, true_iou, name, verdict in sorted(rows, key=lambda row: row[0] - row[1]):
+            errors = "no region" if verdict is None else (
+                f"{'ok' if verdict[0] else 'FAIL'}, {verdict[1]:.2f}, {1000 * verdict[2]:.1f}, {1000 * verdict[3]:.0f}")
+            print(f"| {name} | {detected_iou:.2%} | {true_iou:.2%} | {100 * (true_iou - detected_iou):+.1f} | {errors} |")
 
 
 if __name__ == "__main__":

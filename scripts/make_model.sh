@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # binview | evaluate | all (= uncropped, floor, flat, hard, binview, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -209,6 +209,23 @@ if [[ $STEP == binview || $STEP == all ]]; then
     --max-minutes "${MINUTES10:-80}" --num-threads 2
   cp "$DATA/s8/bin/best.pt" "$DATA/stage8_bin.pt"  # calibrated by train on its validation scans
   cp "$DATA/stage8_bin.pt" src/binseg/models/default.pt
+fi
+
+# Stage 9 candidate (session 2026-12-18 #6, docs/MODEL.md): stage 8 trained on more: 192 fresh randomized scenes
+# (u5, no factor fixed, seeds 1500+) beside stage 8's data, at a lower learning rate.
+more_data() {
+  MORE_DATA=("${HARD_DATA[@]}" "$DATA"/u5/train/*)
+}
+if [[ $STEP == more ]]; then
+  for i in "${!RPARTS[@]}"; do
+    "$BINSEG" simulate --randomize --out "$DATA/u5/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
+      --seed $((1500 + i)) --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+  done
+  hard_data; more_data
+  "$BINSEG" train --view bin "${MORE_DATA[@]}" --out "$DATA/s9/more" --init-from "$DATA/stage8_bin.pt" \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1.5e-4 --seed 6 \
+    --max-minutes "${MINUTES11:-100}" --num-threads "${THREADS:-2}"
+  cp "$DATA/s9/more/best.pt" "$DATA/stage9_more.pt"  # calibrated by train on its validation scans
 fi
 
 if [[ $STEP == finetune ]]; then
