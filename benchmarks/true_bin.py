@@ -77,7 +77,7 @@ def main() -> None:
             given_confusion = confusion_matrix(given.labels.reshape(-1), labels)
             totals["true bin"] += given_confusion
             rows.append((np.mean(iou_per_class(confusion)), np.mean(iou_per_class(given_confusion)),
-                         folder.relative_to(group.parent), verdict))
+                         folder.relative_to(group.parent.parent), verdict))
     print(f"model: {segmenter.info.get('path')}; {sum(counts.values())} scans with a bin "
           f"({counts['right']} detected right, {counts['wrong']} not)\n")
     print("| bin | pooled point mean IoU |\n| --- | ---: |")

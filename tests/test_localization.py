@@ -417,3 +417,24 @@ def test_a_floor_plane_is_no_slant_across_part_tops_with_floor_below_it():
     plane = _lowest_plane(flat, tolerance=0.005, min_cells=30, seed=0, support=support)
     assert plane_tilt_deg(plane) < 0.5
     assert abs(plane[3] / plane[2]) < 0.005                  # at the floor (z = 0) within 5 mm
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_the_table_seen_under_a_drafted_wall_is_no_floor(seed):
+    """A drafted bin (12 degrees) on 5 cm feet, seen 26 degrees from straight down: the camera sees the table
+    under the walls that lean towards it, inside the rim and 7 cm below the floor. Counted as floor, the
+    table there was the floor (-70 mm on both seeds before _support_under_wall); it lies level with the
+    table around the bin, so it is left out, and the floor is found within 5 mm of the truth."""
+    pytest.importorskip("pybullet")
+    from binseg.simulation import simulate_scene
+    from binseg.simulation.truth import read_bin_truth
+
+    fixed = dict(bin_style="drafted", draft_deg=12.0, foot_height=0.05, tilt_deg=26.0, support="table", robot=False,
+                 num_neighbours=0, num_clutter=0, sensor="phoxi-m", bin_depth=0.25, floor_fillet=0.0)
+    scan = simulate_scene(workpiece="washer", num_parts=5, seed=seed, resolution=256, scans_per_scene=1,
+                          randomize=True, factors=fixed)[0]
+    truth = read_bin_truth(scan)
+    detection = detect_bin(scan.points)
+    angle, height = plane_errors(detection.floor_plane, truth["floor_plane"], truth["inner_rim_polygon_xy"])
+    assert detection.kind == "bin"
+    assert angle < 1.0 and height < 0.005
