@@ -438,3 +438,25 @@ def test_the_table_seen_under_a_drafted_wall_is_no_floor(seed):
     angle, height = plane_errors(detection.floor_plane, truth["floor_plane"], truth["inner_rim_polygon_xy"])
     assert detection.kind == "bin"
     assert angle < 1.0 and height < 0.005
+
+
+def test_the_floor_cut_widens_with_the_scans_noise():
+    """interior_mask keeps points down to 5 mm below the floor, or 3 sigma of the scan's noise when more: a
+    floor that parts cover, seen by a noisy sensor, is located high, and the parts under that level must stay
+    the network's to label. The noise travels through to_json / from_json; a record without it is quiet."""
+    from binseg.localization.bin import BinDetection
+
+    square = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    quiet = BinDetection(kind="bin", floor_plane=np.array([0.0, 0.0, 1.0, 0.0]), support_plane=None,
+                         inner_polygon_xy=square, floor_polygon_xy=square, rim_z=0.2, floor_z=0.0,
+                         roi=(-1.0, 1.0, -1.0, 1.0))
+    noisy = BinDetection.from_json({**quiet.to_json(), "noise": 0.01})
+    points = np.array([[0.0, 0.0, -0.004], [0.0, 0.0, -0.02], [0.0, 0.0, -0.04], [2.0, 0.0, 0.0]])
+    assert quiet.interior_mask(points).tolist() == [True, False, False, False]
+    assert noisy.interior_mask(points).tolist() == [True, True, False, False]      # 3 x 10 mm
+    assert noisy.interior_mask(points, tolerance=0.005).tolist() == [True, False, False, False]
+    record = quiet.to_json()
+    record.pop("noise")
+    assert BinDetection.from_json(record).noise == 0.0
+    with pytest.raises(InputError, match="noise"):
+        BinDetection.from_json({**record, "noise": "loud"})

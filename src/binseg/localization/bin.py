@@ -39,6 +39,9 @@ MAX_CELLS_PER_SIDE = 256
 #: Upward planes tried as floors (sequential RANSAC, largest first): tables, room floor, rims and part
 #: tops come before a small bin's floor in a wide view.
 MAX_PLANES = 10
+#: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
+#: scan's noise when that is more.
+FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +57,8 @@ class BinDetection:
     rim_z : rim height, world z. floor_z : floor height at the interior's centroid, world z.
     roi : (x_min, x_max, y_min, y_max) interior bounds plus the margin.
     confidence : 0..1, see diagnostics for its parts.
+    noise : the scan's height noise (of the detection's coarse cells), metres; it widens the floor cut of
+        interior_mask.
     diagnostics : wall height, spill level, plane count, floor fit residual, etc.
     """
 
@@ -66,11 +71,17 @@ class BinDetection:
     floor_z: float
     roi: tuple[float, float, float, float]
     confidence: float = 0.0
+    noise: float = 0.0
     diagnostics: dict = field(default_factory=dict)
 
-    def interior_mask(self, points: np.ndarray, *, tolerance: float = 0.005) -> np.ndarray:
+    def interior_mask(self, points: np.ndarray, *, tolerance: float | None = None) -> np.ndarray:
         """(...) bool per point of a (..., 3) array: inside the interior outline and no lower than
-        tolerance (metres) below the floor plane. NaN rows are False."""
+        tolerance (metres) below the floor plane. NaN rows are False.
+        tolerance : None: FLOOR_CUT, or FLOOR_CUT_SIGMAS times the noise when more. Parts lying on a floor
+            that a noisy sensor sees mostly covered pull its level up (by 1-3 cm at 1-2 cm of noise), and a
+            5 mm cut below that level would call the parts under it background whatever the network says."""
+        if tolerance is None:
+            tolerance = max(FLOOR_CUT, FLOOR_CUT_SIGMAS * float(self.noise))
         return interior_mask(points, self.inner_polygon_xy, self.floor_plane, tolerance=tolerance)
 
     @property
@@ -88,6 +99,7 @@ class BinDetection:
             "floor_z": float(self.floor_z),
             "roi": [float(v) for v in self.roi],
             "confidence": float(self.confidence),
+            "noise": float(self.noise),
             "diagnostics": json.loads(json.dumps(self.diagnostics, default=float)),
         }
 
@@ -96,8 +108,12 @@ class BinDetection:
         from binseg.localization.cell import check_geometry_record
 
         fields = check_geometry_record(record, source=source)
-        return cls(**fields, confidence=float(record.get("confidence", 0.0)),
-                   diagnostics=dict(record.get("diagnostics", {})))
+        diagnostics = dict(record.get("diagnostics", {}))
+        noise = record.get("noise", diagnostics.get("noise", 0.0))
+        if not isinstance(noise, (int, float)) or isinstance(noise, bool) or not 0.0 <= noise < 1.0:
+            raise InputError(f"{source}: noise must be a number of metres in 0..1, got {noise!r}")
+        return cls(**fields, confidence=float(record.get("confidence", 0.0)), noise=float(noise),
+                   diagnostics=diagnostics)
 
 
 # --- geometry helpers shared with Cell -------------------------------------------------------------------
@@ -638,126 +654,8 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
 
 
 #: Width (metres) of a basin's border band in which the support may show under a drafted wall (see
-#: _support_under_wall), and how far outside the basin that support is looked for.
-OVERHANG_BAND, SUPPORT_REACH = 0.06, 0.15
-
-
-def _support_under_wall(region: np.ndarray, image: _HeightImage, is_flat: np.ndarray, *,
-                        tolerance: float) -> np.ndarray:
-    """(rows, cols) bool: the region's cells within OVERHANG_BAND of its border at the height of a flat cell
-    around it (within SUPPORT_REACH outside it). A drafted wall leans out over what the bin stands on, and a
-    camera looking at it from the side more steeply than the draft sees that support under the wall:
-    inside the rim, below the floor, level with the table around the bin."""
-    pixel = image.grid.pixel_size
-    measured = np.isfinite(image.mean)
-    inside = cv2.distanceTransform(np.pad(region, 1).view(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1] * pixel
-    band = region & measured & (inside <= OVERHANG_BAND)
-    outside = cv2.distanceTransform((~region).view(np.uint8), cv2.DIST_L2, 3) * pixel
-    around = ~region & is_flat & measured & (outside <= SUPPORT_REACH)
-    if not band.any() or not around.any():
-        return np.zeros_like(region)
-    levels = np.sort(image.mean[around])
-    heights = image.mean[band]
-    # The nearest level around, above or below each band cell.
-    at = np.clip(np.searchsorted(levels, heights), 1, len(levels) - 1) if len(levels) > 1 else np.zeros(len(heights), int)
-    gap = np.minimum(np.abs(levels[at] - heights), np.abs(levels[np.maximum(at - 1, 0)] - heights))
-    out = np.zeros_like(region)
-    out[band] = gap < tolerance
-    return out
-
-
-def _basin_floor(image: _HeightImage, region: np.ndarray, is_flat: np.ndarray, *, tolerance: float,
-                 min_cells: int, seed: int) -> tuple[np.ndarray, int] | None:
-    """(floor plane, its flat cells) of a basin, or None when it has no floor (too few cells on its lowest
-    plane, or more than MAX_BELOW_SHARE of its cells below it). The support seen under a drafted wall
-    (_support_under_wall) is left out first; only where no floor passes without it is it looked at (a
-    bin so full that what shows of its floor lies in that band)."""
-    x, y = image.grid.cell_centres()
-    measured = np.isfinite(image.mean)
-    under_wall = _support_under_wall(region, image, is_flat, tolerance=tolerance)
-    for left_out in ((under_wall, np.zeros_like(region)) if under_wall.any() else (under_wall,)):
-        rs, cs = np.nonzero(region & is_flat & ~left_out)
-        judged = region & measured & ~left_out
-        rm, cm = np.nonzero(judged)
-        plane = _lowest_plane(np.column_stack([x[cs], y[rs], image.mean[rs, cs]]), tolerance=tolerance,
-                              min_cells=min_cells, seed=seed,
-                              support=np.column_stack([x[cm], y[rm], image.mean[rm, cm]]))
-        if plane is None:
-            continue
-        above = _above(image, plane, image.mean)
-        with np.errstate(invalid="ignore"):
-            floor_cells = int((region & is_flat & ~left_out & (np.abs(above) < tolerance)).sum())
-            below = int((judged & (above < -2 * tolerance)).sum())
-        if floor_cells >= max(8, min_cells // 4) and below <= MAX_BELOW_SHARE * max(int(judged.sum()), 1):
-            return plane, floor_cells
-    return None
-
-
-def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, centre: np.ndarray, *,
-                tolerance: float, level: float, min_area: float, min_cells: int, seed: int) -> list[_Candidate]:
-    """Bin interiors: basins at least `level` deep (below the height at which water poured into them
-    would spill out, see _spill_heights) holding min_cells flat cells on their lowest plane (the
-    floor), min_area, at most MAX_BELOW_SHARE of their cells below that floor, and measured wall on at
-    least MIN_WALL_SHARE of their border (the rest: the view's edge, unseen regions), the border taken
-    past the cells without data next to the basin, as far as the fill reaches (half for cells without
-    data beyond that)."""
-    grid = image.grid
-    pixel = grid.pixel_size
-    rows, cols = grid.shape
-    measured = np.isfinite(image.top)
-    # Cells without data take the height around them: a shadow or a dropout is no way out of a bin, however
-    # wide. An arm over the bin shadows floor and rim together, and that shadow can reach the image edge;
-    # were it a way out, the bin's water would drain through it and only a pocket beside the arm would
-    # stay. So the ways out are the unseen regions beyond the data (outside the convex hull of the
-    # measured cells: beyond the field of view or the working range); what lies between measured cells is
-    # unknown, and unknown is taken as no lower than around it.
-    fill_steps = max(3, int(np.ceil(0.05 / pixel)))
-    filled = _fill_missing(image.top, outside, steps=fill_steps, fill_all=True)
-    spill = _pooled_spill_heights(filled, outside | ~np.isfinite(filled))
-    with np.errstate(invalid="ignore"):
-        water = np.where(np.isfinite(filled), spill - filled, 0.0)
-        flooded = water > tolerance
-        deep = measured & (water >= level)
-    num, labels = cv2.connectedComponents(flooded.view(np.uint8), connectivity=4)
-    deep_counts = np.bincount(labels[deep], minlength=num)
-    deep_counts[0] = 0
-    x, y = grid.cell_centres()
-    centre_cell = np.floor((centre - np.asarray(grid.origin_xy)) / pixel + 0.5).astype(int)
-    image_edge = np.zeros(grid.shape, dtype=bool)
-    image_edge[[0, -1], :] = image_edge[:, [0, -1]] = True
-    found = []
-    for label in np.flatnonzero(deep_counts >= min_cells):
-        region = _fill_holes(labels == label)
-        if region.sum() * pixel ** 2 < min_area:
-            continue
-        floor = _basin_floor(image, region, is_flat, tolerance=tolerance, min_cells=min_cells, seed=seed)
-        if floor is None:
-            continue
-        plane, floor_cells = floor
-        # The border is looked at past cells without data (up to the fill's reach): a wall seen from far
-        # above or at a slant shadows the floor beside it, and the region then borders on that shadow
-        # (filled at the rim's height) all round; what holds the water is the wall beyond it.
-        reach = _reach_through_missing(region, ~measured & ~outside, fill_steps)
-        ring = _dilate(reach, kernel=_CROSS) & ~reach
-        with np.errstate(invalid="ignore"):
-            on_wall = int((ring & measured & (_above(image, plane, image.top) >= level)).sum())
-        on_edge = int((reach & image_edge).sum() + (ring & outside).sum())
-        on_missing = int((ring & ~measured & ~outside).sum())
-        share = on_wall / max(on_wall + on_edge + 0.5 * on_missing, 1)
-        if share < MIN_WALL_SHARE:
-            continue
-        if 0 <= centre_cell[1] < rows and 0 <= centre_cell[0] < cols and region[centre_cell[1], centre_cell[0]]:
-            distance = 0.0
-        else:
-            fr, fc = np.nonzero(region)
-            distance = float(np.sqrt(np.min((x[fc] - centre[0]) ** 2 + (y[fr] - centre[1]) ** 2)))
-        found.append(_Candidate(plane, region, floor_cells, share, on_edge > 0, distance))
-    return found
-
-
-#: Width (metres) of a basin's border band in which the support may show under a drafted wall (see
-#: _support_under_wall), and how far outside the basin that support is looked for.
-OVERHANG_BAND, SUPPORT_REACH = 0.06, 0.15
+#: _support_under_wall; the support is looked for up to SUPPORT_REACH outside the basin).
+OVERHANG_BAND = 0.06
 
 
 def _support_under_wall(region: np.ndarray, image: _HeightImage, is_flat: np.ndarray, *,
@@ -1485,6 +1383,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                    "view_centre": [round(float(v), 4) for v in centre],
                    "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
     object.__setattr__(detection, "diagnostics", diagnostics)
+    object.__setattr__(detection, "noise", float(noise))
     return detection
 
 
