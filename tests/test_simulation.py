@@ -95,6 +95,44 @@ def test_random_flat_scene_fits_the_bin_and_records_each_part():
     assert (scans[0].labels == 1).any()
 
 
+def test_random_wire_parts_are_thin_wires_whose_pieces_leave_their_openings_open():
+    """Each kind's wire radius is drawn in RANDOM_WIRE_RADIUS (a torus lies as thin as its wire), and the
+    collision pieces follow the wire: a bent wire's straight stretches, a ring's and a coil's arcs together
+    hold a small share of the part's convex hull, where one hull would fill the ring or the coil's core (and
+    the parts would stack like discs)."""
+    import trimesh
+
+    from binseg.simulation.workpieces import RANDOM_WIRE_RADIUS, random_wire_workpiece
+
+    rng = np.random.default_rng(7)
+    for kind in ("torus", "bent_wire", "coil"):
+        for _ in range(4):
+            part = random_wire_workpiece(rng, kind)
+            wire = part.params["wire_radius"]
+            assert part.name == f"random_wire:{kind}" and RANDOM_WIRE_RADIUS[0] <= wire <= RANDOM_WIRE_RADIUS[1]
+            assert part.extents.max() <= 0.15 + 2 * wire + 1e-6 and part.mass > 0
+            if kind == "torus":
+                assert np.sort(part.extents)[0] == pytest.approx(2 * wire, rel=1e-3)
+            if kind == "bent_wire":   # a piece per straight stretch
+                assert len(part.convex_pieces) == len(part.params["lengths"])
+                continue
+            whole = trimesh.convex.convex_hull(part.vertices).volume
+            pieces = sum(trimesh.convex.convex_hull(piece).volume for piece in part.convex_pieces)
+            assert pieces < 0.6 * whole
+    first = random_wire_workpiece(np.random.default_rng(3))
+    assert np.array_equal(first.vertices, random_wire_workpiece(np.random.default_rng(3)).vertices)
+    with pytest.raises(InputError, match="random wire part kind must be one of"):
+        random_wire_workpiece(rng, "plate")
+
+
+def test_random_wire_scene_drops_wire_parts_into_the_bin():
+    scans = simulate_scene(bin="euro_eighth", workpiece="random_wire", num_parts=3, noise="ideal", seed=2,
+                           resolution=64, scans_per_scene=1)
+    parts = scans[0].meta["parts"]
+    assert len(parts) == 3 and all(p["workpiece"].startswith("random_wire:") and "shape" in p for p in parts)
+    assert (scans[0].labels == 1).any()
+
+
 def test_fill_counts_rise_and_end_full():
     counts = fill_counts(40, 4, np.random.default_rng(3))
     assert counts == sorted(counts) and counts[-1] == 40 and counts[0] >= 1

@@ -20,8 +20,9 @@ from binseg.io.layout import Scan
 from binseg.simulation.bins import Bin, resolve_bin
 from binseg.simulation.noise import NoiseModel, apply_noise, resolve_noise
 from binseg.simulation.sensor import CAMERA_HEIGHT, RESOLUTION, Camera, RayScene, camera_rays, look_down_camera
-from binseg.simulation.workpieces import (RANDOM_FLAT_NAME, RANDOM_FLAT_SIZE, RANDOM_NAME, RANDOM_NAMES, Workpiece,
-                                          random_flat_workpiece, random_workpiece, resolve_workpiece)
+from binseg.simulation.workpieces import (RANDOM_FLAT_NAME, RANDOM_FLAT_SIZE, RANDOM_NAME, RANDOM_NAMES,
+                                          RANDOM_WIRE_NAME, Workpiece, random_flat_workpiece, random_wire_workpiece,
+                                          random_workpiece, resolve_workpiece)
 from binseg.types import BACKGROUND, IGNORE, SEMANTIC_CLASSES, UNITS, WORKPIECE
 
 _SEMANTIC_ID = {name: value for value, name in SEMANTIC_CLASSES.items()}
@@ -155,6 +156,8 @@ def _scene_parts(workpiece, num_parts: int, rng: np.random.Generator, bin: Bin) 
     if workpiece == RANDOM_FLAT_NAME:
         max_size = 0.8 * min(bin.inner_size[:2])
         return [random_flat_workpiece(rng, max_size=max_size) for _ in range(num_parts)]
+    if workpiece == RANDOM_WIRE_NAME:
+        return [random_wire_workpiece(rng) for _ in range(num_parts)]
     return [workpiece] * num_parts
 
 

@@ -284,7 +284,12 @@ RANDOM_KINDS = ("box", "cylinder", "ring", "bent_plate", "blob")
 RANDOM_FLAT_NAME = "random_flat"
 RANDOM_FLAT_KINDS = ("plate", "carton", "bent_sheet")
 RANDOM_FLAT_SIZE = (0.08, 0.35)
-RANDOM_NAMES = (RANDOM_NAME, RANDOM_FLAT_NAME)
+#: Wire-formed parts drawn per part: rings, bent wires and coils, whose thin strands leave the floor visible
+#: between them, so that a pile of them reads as parts and not as a rough floor.
+RANDOM_WIRE_NAME = "random_wire"
+RANDOM_WIRE_KINDS = ("torus", "bent_wire", "coil")
+RANDOM_WIRE_RADIUS = (0.0015, 0.005)
+RANDOM_NAMES = (RANDOM_NAME, RANDOM_FLAT_NAME, RANDOM_WIRE_NAME)
 
 
 def list_workpieces() -> dict[str, str]:
@@ -294,6 +299,8 @@ def list_workpieces() -> dict[str, str]:
     names[RANDOM_FLAT_NAME] = (f"a different large flat part per part ({RANDOM_FLAT_SIZE[0] * 1000:.0f}-"
                                f"{RANDOM_FLAT_SIZE[1] * 1000:.0f} mm, at most 80 % of the bin's width): "
                                + ", ".join(RANDOM_FLAT_KINDS))
+    names[RANDOM_WIRE_NAME] = (f"a different wire-formed part per part ({RANDOM_WIRE_RADIUS[0] * 2000:.0f}-"
+                               f"{RANDOM_WIRE_RADIUS[1] * 2000:.0f} mm wire): " + ", ".join(RANDOM_WIRE_KINDS))
     return names
 
 
@@ -405,6 +412,64 @@ def random_flat_workpiece(rng: np.random.Generator, kind: str | None = None, *,
         pieces = [base, leg]
         params = {"size": [length, width, thickness], "flange": flange, "bend_rad": bend}
     return _finish(f"random_flat:{kind}", mesh, pieces, {"kind": kind, **params})
+
+
+def _wire_along(points: np.ndarray, radius: float, per_piece: int = 1):
+    """A wire of the given radius along a polyline (K, 3): one cylinder per segment, and every per_piece
+    consecutive segments one collision piece (the hull of the whole would be a solid; fewer pieces drop
+    faster)."""
+    import trimesh
+
+    segments = [trimesh.creation.cylinder(radius=radius, segment=[a, b], sections=8)
+                for a, b in zip(points[:-1], points[1:]) if np.linalg.norm(b - a) > 1e-6]
+    pieces = [np.vstack([segment.vertices for segment in segments[i:i + per_piece]])
+              for i in range(0, len(segments), per_piece)]
+    return trimesh.util.concatenate(segments), pieces
+
+
+def random_wire_workpiece(rng: np.random.Generator, kind: str | None = None) -> Workpiece:
+    """A random wire-formed part: a ring of wire (a torus), a wire bent once or twice (a hook, a U, a
+    Z), or a coil spring.
+
+    kind : one of RANDOM_WIRE_KINDS, or None to draw one. Wire radii are uniform in RANDOM_WIRE_RADIUS; the
+    largest sizes log-uniform in 30-150 mm.
+    """
+    import trimesh
+
+    kind = RANDOM_WIRE_KINDS[int(rng.integers(len(RANDOM_WIRE_KINDS)))] if kind is None else kind
+    if kind not in RANDOM_WIRE_KINDS:
+        raise InputError(f"random wire part kind must be one of {', '.join(RANDOM_WIRE_KINDS)}, got {kind!r}")
+    wire = float(rng.uniform(*RANDOM_WIRE_RADIUS))
+    size = float(np.exp(rng.uniform(np.log(0.03), np.log(0.15))))
+    if kind == "torus":
+        major = max(size / 2 - wire, 3 * wire)
+        mesh = trimesh.creation.torus(major_radius=major, minor_radius=wire, major_sections=24, minor_sections=8)
+        angle = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
+        # 8 arcs: the ring's hull would be a solid disc.
+        pieces = [mesh.vertices[(angle >= low - 0.05) & (angle <= low + np.pi / 4 + 0.05)]
+                  for low in np.linspace(-np.pi, np.pi, 8, endpoint=False)]
+        params = {"major_radius": major, "wire_radius": wire}
+    elif kind == "bent_wire":
+        num_bends = int(rng.integers(1, 3))
+        lengths = size * rng.uniform(0.3, 1.0, num_bends + 1)
+        heading, point, points = 0.0, np.zeros(3), [np.zeros(3)]
+        for index, length in enumerate(lengths):
+            if index:
+                heading += float(rng.choice([-1.0, 1.0]) * rng.uniform(np.pi / 4, np.pi * 0.9))
+            point = point + length * np.array([np.cos(heading), np.sin(heading), 0.0])
+            points.append(point)
+        mesh, pieces = _wire_along(np.asarray(points), wire)
+        params = {"lengths": lengths.tolist(), "wire_radius": wire}
+    else:
+        coil_radius = float(np.clip(size * rng.uniform(0.1, 0.3), 3 * wire, None))
+        pitch = float(rng.uniform(2.5, 6.0)) * wire
+        turns = float(np.clip(size / pitch, 1.5, 6.0))
+        t = np.linspace(0.0, 2 * np.pi * turns, int(np.ceil(turns * 12)) + 1)
+        # A collision piece per quarter turn.
+        mesh, pieces = _wire_along(np.column_stack([coil_radius * np.cos(t), coil_radius * np.sin(t),
+                                                    pitch * t / (2 * np.pi)]), wire, per_piece=3)
+        params = {"coil_radius": coil_radius, "pitch": pitch, "turns": turns, "wire_radius": wire}
+    return _finish(f"random_wire:{kind}", mesh, pieces, {"kind": kind, **params})
 
 
 # --- user CAD ----------------------------------------------------------------------------------------
