@@ -15,6 +15,11 @@ simulate() {  # name bin workpiece seed scans
     --noise phoxi --workers "$WORKERS" --no-pictures
 }
 
+randomized() {  # name workpiece seed scans [more simulate options]: uncropped randomized scenes, 4 scans each
+  "$BINSEG" simulate --randomize --out "$DATA/$1" --workpiece "$2" --seed "$3" --scans "$4" "${@:5}" \
+    --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
+}
+
 # Training: six bins, ten workpieces (random shapes among them), phoxi-like sensor noise.
 TRAIN=(
   "paper_small plate_holes" "paper_large l_bracket" "euro_quarter washer" "euro_eighth channel"
@@ -150,14 +155,8 @@ fi
 # Stage 6 (shipped): stage 5 trained on more, with randomized scenes of large flat parts (plates, cartons, bent sheets up
 # to 350 mm: `--workpiece random_flat`), whose flat tops span much of the view; held out: u3/test.
 if [[ $STEP == flat || $STEP == all ]]; then
-  for i in $(seq 0 11); do
-    "$BINSEG" simulate --randomize --out "$DATA/u3/train/$i-random_flat" --workpiece random_flat \
-      --seed $((460 + i)) --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
-  done
-  for i in 0 1; do
-    "$BINSEG" simulate --randomize --out "$DATA/u3/test/$i-random_flat" --workpiece random_flat \
-      --seed $((995 + i)) --scans 8 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
-  done
+  for i in $(seq 0 11); do randomized "u3/train/$i-random_flat" random_flat $((460 + i)) 16; done
+  for i in 0 1; do randomized "u3/test/$i-random_flat" random_flat $((995 + i)) 8; done
   FLOOR_ARGS=(--height-input floor --arch unet --base-channels 8 --frame-size 256 --pixel-size 2
               --pixel-size-rule auto --crop-size 160 --gain 0 --tilt 0.1 --batch-size 12 --no-progress)
   "$BINSEG" train --view whole "$DATA"/u/train/* "$DATA"/u2/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* --out "$DATA/floor/run3" \
@@ -212,19 +211,19 @@ if [[ $STEP == binview || $STEP == all ]]; then
 fi
 
 # Stage 9 candidate (session 2026-12-18 #6, docs/MODEL.md): stage 8 trained on more: 192 fresh randomized scenes
-# (u5, no factor fixed, seeds 1500+) beside stage 8's data, at a lower learning rate.
+# (u5, no factor fixed) and 192 of wire-formed parts (u6: rings of wire, bent wires, coils; `--workpiece
+# random_wire`) beside stage 8's data, at a lower learning rate. Held out: u6/test.
 more_data() {
-  MORE_DATA=("${HARD_DATA[@]}" "$DATA"/u5/train/*)
+  MORE_DATA=("${HARD_DATA[@]}" "$DATA"/u5/train/* "$DATA"/u6/train/*)
 }
 if [[ $STEP == more ]]; then
-  for i in "${!RPARTS[@]}"; do
-    "$BINSEG" simulate --randomize --out "$DATA/u5/train/$i-${RPARTS[$i]}" --workpiece "${RPARTS[$i]}" \
-      --seed $((1500 + i)) --scans 16 --scans-per-scene 4 --resolution 384 --no-pictures --workers "$WORKERS"
-  done
+  for i in "${!RPARTS[@]}"; do randomized "u5/train/$i-${RPARTS[$i]}" "${RPARTS[$i]}" $((1500 + i)) 16; done
+  for i in $(seq 0 11); do randomized "u6/train/$i-random_wire" random_wire $((1600 + i)) 16; done
+  for i in 0 1; do randomized "u6/test/$i-random_wire" random_wire $((1997 + i)) 8; done
   hard_data; more_data
   "$BINSEG" train --view bin "${MORE_DATA[@]}" --out "$DATA/s9/more" --init-from "$DATA/stage8_bin.pt" \
     --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1.5e-4 --seed 6 \
-    --max-minutes "${MINUTES11:-100}" --num-threads "${THREADS:-2}"
+    --max-minutes "${MINUTES11:-80}" --num-threads "${THREADS:-2}"
   cp "$DATA/s9/more/best.pt" "$DATA/stage9_more.pt"  # calibrated by train on its validation scans
 fi
 
@@ -237,8 +236,8 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen u/test u2/test u3/test u4/test; do
-    [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat
+  for set in test unseen u/test u2/test u3/test u4/test u6/test; do
+    [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat, u6/test by step more
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
   if [ -d ../shared/real/phoxi ]; then

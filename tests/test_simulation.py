@@ -125,12 +125,19 @@ def test_random_wire_parts_are_thin_wires_whose_pieces_leave_their_openings_open
         random_wire_workpiece(rng, "plate")
 
 
-def test_random_wire_scene_drops_wire_parts_into_the_bin():
-    scans = simulate_scene(bin="euro_eighth", workpiece="random_wire", num_parts=3, noise="ideal", seed=2,
-                           resolution=64, scans_per_scene=1)
-    parts = scans[0].meta["parts"]
-    assert len(parts) == 3 and all(p["workpiece"].startswith("random_wire:") and "shape" in p for p in parts)
-    assert (scans[0].labels == 1).any()
+def test_random_wire_parts_come_to_rest_on_the_bins_floor():
+    """Thin pieces must not fall through the floor in the drop: every part's centre ends inside the bin's inner
+    box, no higher than its rim, and some of them show in the labels."""
+    bin_model = builtin_bin("euro_eighth")
+    scan = simulate_scene(bin=bin_model, workpiece="random_wire", num_parts=4, noise="ideal", seed=2,
+                          resolution=64, scans_per_scene=1)[0]
+    centres = np.array([np.asarray(p["T_world_from_part"])[:3, 3] for p in scan.meta["parts"]])
+    names = {p["workpiece"].split(":")[0] for p in scan.meta["parts"]}
+    half = np.asarray(bin_model.inner_size[:2]) / 2
+    assert len(centres) == 4 and names == {"random_wire"}
+    assert (np.abs(centres[:, :2]) <= half).all()
+    assert (centres[:, 2] >= 0.0).all() and (centres[:, 2] <= bin_model.rim_z).all()   # the floor is z = 0
+    assert (scan.labels == 1).any()
 
 
 def test_fill_counts_rise_and_end_full():
