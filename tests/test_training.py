@@ -115,6 +115,24 @@ def test_gain_and_tilt_by_hand():
     assert abs(added[1, 2] - added[1, 1]) <= 0.25 + 1e-6
 
 
+def test_frames_that_follow_the_bin_detection_are_keyed_by_its_version(toy_data, monkeypatch):
+    """A bin-view frame, or one with the floor input, is made from the scan's bin detection: when the detection
+    changes (DETECTION_VERSION), the cache must make new frames, not hand back the old ones. A whole-view
+    frame of standardized heights uses no detection, and keeps its key."""
+    import binseg.localization.bin as bin_module
+
+    source = frames.list_scan_sources([toy_data[1]])[0]
+    floor = PreprocessConfig(frame_size=64, fill_kernel=7, pixel_size_rule="fixed", height_input="floor")
+    before = {(view, name): frames.cache_key(source, config, view)
+              for view in ("whole", "bin") for name, config in (("plain", PREPROCESS), ("floor", floor))}
+    monkeypatch.setattr(bin_module, "DETECTION_VERSION", bin_module.DETECTION_VERSION + 1)
+    after = {key: frames.cache_key(source, config, key[0])
+             for key, config in ((key, PREPROCESS if key[1] == "plain" else floor) for key in before)}
+    assert after[("whole", "plain")] == before[("whole", "plain")]
+    assert all(after[key] != before[key] for key in before if key != ("whole", "plain"))
+    assert len(set(before.values())) == 4
+
+
 def test_context_variation_crops_wider_and_has_its_own_cache_identity(tmp_path):
     points = np.array([[[0.0, 0.0, 0.1], [0.12, 0.0, 0.0]], [[0.5, 0.0, 0.0], [0.0, 0.05, 0.2]]], np.float32)
     write_dataset_info(tmp_path, {"name": "ctx"})

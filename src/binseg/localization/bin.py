@@ -39,6 +39,9 @@ MAX_CELLS_PER_SIDE = 256
 #: Upward planes tried as floors (sequential RANSAC, largest first): tables, room floor, rims and part
 #: tops come before a small bin's floor in a wide view.
 MAX_PLANES = 10
+#: Bumped whenever detect_bin gives another result for the same points: training's frame cache keys on it
+#: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut.
+DETECTION_VERSION = 2
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0

@@ -149,7 +149,18 @@ def cache_key(source: ScanSource, config: PreprocessConfig, view: str = "whole")
     record = {"version": CACHE_VERSION, "scan": source.identity, "preprocess": preprocess}
     if view != "whole":  # "whole" keeps the keys of caches written before views existed
         record["view"] = view
+    if uses_detection(config, view):
+        # The frame follows the bin detection (its roi, interior and floor): a detection that changes makes
+        # new frames, not stale ones found under the old key.
+        from binseg.localization.bin import DETECTION_VERSION
+
+        record["detection"] = DETECTION_VERSION
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def uses_detection(config: PreprocessConfig, view: str) -> bool:
+    """Whether a training frame depends on the scan's bin detection: the bin view, and the floor input."""
+    return view == "bin" or config.height_input == "floor"
 
 
 def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path, *, view: str = "whole") -> Path:
@@ -175,7 +186,7 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path,
     if scan.labels is None:
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
                          "(simulated, auto-labelled or corrected)")
-    detection = locate_bin_of(scan) if view == "bin" or config.height_input == "floor" else None
+    detection = locate_bin_of(scan) if uses_detection(config, view) else None
     prepared = _preprocess_bin_view(scan, config, detection) if view == "bin" and detection is not None else None
     if prepared is None:
         prepared = _preprocess_whole_view(scan, config, None if detection is None else detection.floor_plane)
