@@ -148,6 +148,13 @@ def _gear_outline(radius: float, num_teeth: int, tooth: float):
 
 # --- the twelve built-in parts ------------------------------------------------------------------------
 
+def _arc_pieces(vertices: np.ndarray, angle: np.ndarray) -> list[np.ndarray]:
+    """A ring's collision pieces: its vertices in 8 overlapping arcs by their angle about its axis (the ring's
+    convex hull would be a solid disc)."""
+    return [vertices[(angle >= low - 0.05) & (angle <= low + np.pi / 4 + 0.05)]
+            for low in np.linspace(-np.pi, np.pi, 8, endpoint=False)]
+
+
 def _plate_holes():
     from shapely.geometry import box
 
@@ -238,14 +245,8 @@ def _ring_screw():
     shank = trimesh.creation.cylinder(radius=0.006, height=0.05, sections=16)
     shank.apply_translation([0, 0, 0.025 + minor / 2])
     mesh = trimesh.util.concatenate([ring, shank])
-    # The ring as 8 arc pieces: its convex hull would be a solid disc.
     vertices = ring.vertices - [0, 0, major + 0.05]
-    angle = np.arctan2(vertices[:, 2], vertices[:, 0])
-    pieces = [shank]
-    for low in np.linspace(-np.pi, np.pi, 8, endpoint=False):
-        upper = low + 2 * np.pi / 8
-        sector = (angle >= low - 0.05) & (angle <= upper + 0.05)
-        pieces.append(ring.vertices[sector])
+    pieces = [shank] + _arc_pieces(ring.vertices, np.arctan2(vertices[:, 2], vertices[:, 0]))
     return mesh, pieces, {"ring_diameter": 2 * major, "wire": 2 * minor, "shank": [0.012, 0.05]}
 
 
@@ -341,9 +342,7 @@ def random_workpiece(rng: np.random.Generator, kind: str | None = None) -> Workp
         inner = outer * rng.uniform(0.3, 0.8)
         thickness = max(size * rng.uniform(0.02, 0.3), 0.0015)
         mesh = trimesh.creation.annulus(r_min=inner, r_max=outer, height=thickness, sections=24)
-        angle = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
-        pieces = [mesh.vertices[(angle >= low - 0.05) & (angle <= low + np.pi / 4 + 0.05)]
-                  for low in np.linspace(-np.pi, np.pi, 8, endpoint=False)]
+        pieces = _arc_pieces(mesh.vertices, np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0]))
         params = {"outer_radius": outer, "inner_radius": inner, "thickness": thickness}
     elif kind == "bent_plate":
         thickness = max(size * rng.uniform(0.01, 0.05), 0.0015)
@@ -444,10 +443,7 @@ def random_wire_workpiece(rng: np.random.Generator, kind: str | None = None) -> 
     if kind == "torus":
         major = max(size / 2 - wire, 3 * wire)
         mesh = trimesh.creation.torus(major_radius=major, minor_radius=wire, major_sections=24, minor_sections=8)
-        angle = np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0])
-        # 8 arcs: the ring's hull would be a solid disc.
-        pieces = [mesh.vertices[(angle >= low - 0.05) & (angle <= low + np.pi / 4 + 0.05)]
-                  for low in np.linspace(-np.pi, np.pi, 8, endpoint=False)]
+        pieces = _arc_pieces(mesh.vertices, np.arctan2(mesh.vertices[:, 1], mesh.vertices[:, 0]))
         params = {"major_radius": major, "wire_radius": wire}
     elif kind == "bent_wire":
         num_bends = int(rng.integers(1, 3))
