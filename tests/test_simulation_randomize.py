@@ -267,6 +267,22 @@ def test_the_bin_rim_is_in_view_of_drawn_cameras():
         assert (u > 0).all() and (u < 47).all() and (v > 0).all() and (v < 47).all()
 
 
+def test_drawn_cameras_see_the_whole_floor_within_the_sensors_range():
+    # Scenes whose tilted views put the far side of the floor beyond the working range before the range was
+    # checked per view (seeds 23, 49, 57 had 2-4 such views of 4). The depth is computed here from the pose.
+    for seed in (23, 49, 57):
+        plan = plan_scene(seed=seed, fixed={"scene_kind": "bin"})
+        near, far = plan.sensor.working_range
+        floor = np.asarray(plan.truth["inner_floor_polygon_xy"])
+        rim = np.asarray(plan.truth["inner_rim_polygon_xy"])
+        corners = np.vstack([np.column_stack([floor, np.full(len(floor), plan.truth["floor_z"])]),
+                             np.column_stack([rim, np.full(len(rim), plan.truth["rim_z"])])])
+        for index in range(4):
+            camera, view = draw_view(plan, seed=seed, scan_index=index, resolution=48)
+            depth = (corners - camera.position) @ camera.T_world_from_cam[:3, 2]
+            assert near <= depth.min() and depth.max() <= far, (seed, index, view)
+
+
 # --- dataset and CLI -----------------------------------------------------------------------------------------
 
 def _scan_files(folder):

@@ -395,7 +395,8 @@ def _standoff_range(sensor, truth: dict, container: Bin) -> tuple[float, float]:
 def draw_view(plan: ScenePlan, *, seed: int, scan_index: int, resolution: int, fixed: dict | None = None,
               tries: int = 25) -> tuple[Camera, dict]:
     """The camera of one scan: stand-off, tilt, azimuth, roll and aim offset drawn (or fixed) until the
-    bin's rim lies inside the image and the camera clears the robot. Returns (Camera, camera factors,
+    bin's rim lies inside the image, its rim and floor within the sensor's working range, and the camera
+    clears the robot. Returns (Camera, camera factors,
     with "bin_rim_in_view" saying whether the whole rim is seen)."""
     fixed = check_factors(fixed)
     rng = _stream(seed, "view", scan_index)
@@ -403,6 +404,9 @@ def draw_view(plan: ScenePlan, *, seed: int, scan_index: int, resolution: int, f
     intrinsics = sensor_intrinsics(plan.sensor, resolution, principal_offset=principal)
     rim = np.asarray(plan.truth["inner_rim_polygon_xy"])
     rim_points = np.column_stack([rim, np.full(len(rim), plan.truth["rim_z"])])
+    floor = np.asarray(plan.truth["inner_floor_polygon_xy"])
+    floor_points = np.column_stack([floor, np.full(len(floor), plan.truth["floor_z"])])
+    near, far = plan.sensor.working_range
     half = np.asarray(plan.bin.outer_half_xy)
     low, high = plan.standoff_range
     best = None
@@ -423,9 +427,13 @@ def draw_view(plan: ScenePlan, *, seed: int, scan_index: int, resolution: int, f
         in_view = bool((depth > 0).all() and (pixels >= -0.5 + margin).all()
                        and (pixels[:, 0] <= resolution - 0.5 - margin).all()
                        and (pixels[:, 1] <= resolution - 0.5 - margin).all())
+        # The stand-off range assumes a level camera: tilted, the far side of the floor lies deeper along the
+        # axis and can leave the working range, which leaves an interior without data (no real cell does that).
+        _, floor_depth = project_points(camera, floor_points)
+        in_range = bool(depth.min() >= near and floor_depth.max() <= far - 0.01)
         clear = all(not ((camera.position >= lo) & (camera.position <= hi)).all() for lo, hi in plan.avoid_boxes)
         best = (camera, {**pick.values, "principal_offset_px": [round(float(v), 4) for v in principal],
                          "bin_rim_in_view": in_view})
-        if in_view and clear:
+        if in_view and in_range and clear:
             break
     return best
