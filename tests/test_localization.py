@@ -460,3 +460,43 @@ def test_the_floor_cut_widens_with_the_scans_noise():
     assert BinDetection.from_json(record).noise == 0.0
     with pytest.raises(InputError, match="noise"):
         BinDetection.from_json({**record, "noise": "loud"})
+
+
+def test_parts_heaped_above_the_rim_of_a_shallow_tray_leave_its_outline_whole():
+    # A bar lying across a 5 cm tray from wall to wall, 3 cm above the rim, splits the opening in two
+    # pockets; the bin is both, and its outline the whole rim, not the pocket under the view centre.
+    scene = ToteScene(depth=0.05, draft_deg=0.0, num_parts=0, hole_fraction=0.0, seed=3)
+    points = make_tote_scene(scene)
+    on_bar = (np.abs(points[:, 0] - 0.1) < 0.04) & (np.abs(points[:, 1]) < 0.18 + 0.025)
+    points[on_bar, 2] = 0.08
+    truth = bin_truth(scene)
+    detection = detect_bin(points)
+    assert detection.is_bin
+    angle, height = plane_errors(detection.floor_plane, truth["floor_plane"], truth["inner_rim_polygon_xy"])
+    assert angle < 1 and height < 0.005
+    assert outline_distance(detection.inner_polygon_xy, truth["inner_rim_polygon_xy"]) < 0.01
+
+
+def test_enclosed_pockets_join_the_pockets_a_heap_splits_off_and_nothing_else():
+    from binseg.localization.bin import _enclosed_pockets
+
+    above = np.zeros((20, 30))                       # heights above the floor plane
+    wall = np.zeros((20, 30), dtype=bool)
+    wall[2:18, 2:28] = True
+    wall[4:16, 4:26] = False                         # a ring two cells wide around the opening
+    wall[4:16, 12:14] = True                         # a heap of parts from wall to wall
+    wall[9, 3] = False                               # a dropout inside the ring band: a hole, no pocket
+    wall[8:12, 19:23] = True                         # a part in the right pocket; a low patch (the support)
+    above[wall] = 0.06
+    interior = np.zeros_like(wall)
+    interior[4:16, 4:12] = True                      # the pocket the coarse basin found
+    pocket = np.zeros_like(wall)
+    pocket[4:16, 14:26] = True
+    pocket &= ~wall
+    below = ~wall
+    joined = _enclosed_pockets(interior, wall, below, above, level=0.025, noise=0.001)
+    np.testing.assert_array_equal(joined, interior | pocket)
+    assert not joined[9, 3]
+    # The same pocket lower than the floor (the support seen between the bin and an arm) stays out.
+    above[pocket] = -0.05
+    np.testing.assert_array_equal(_enclosed_pockets(interior, wall, below, above, level=0.025, noise=0.001), interior)

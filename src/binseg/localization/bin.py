@@ -40,8 +40,9 @@ MAX_CELLS_PER_SIDE = 256
 #: tops come before a small bin's floor in a wide view.
 MAX_PLANES = 10
 #: Bumped whenever detect_bin gives another result for the same points: training's frame cache keys on it
-#: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut.
-DETECTION_VERSION = 2
+#: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut; 3: the
+#: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets).
+DETECTION_VERSION = 3
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -958,6 +959,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     if not seed_counts.any():
         return None
     interior = _fill_holes((seed_counts >= max(1, 0.01 * seed_counts.max()))[labels])
+    with np.errstate(invalid="ignore"):
+        enclosing = wall & ~(raw_above > rim_guess + ENCLOSURE_SLACK)
+    interior = _enclosed_pockets(interior, enclosing, np.isfinite(above) & ~wall, raw_above, level=level,
+                                 noise=noise)
     reaches_edge = bool(interior[0].any() or interior[-1].any() or interior[:, 0].any() or interior[:, -1].any())
     if reaches_edge and not touches_edge:
         return None  # the fine image let the interior out (a gap in a thin wall): keep the coarse outline
@@ -1062,6 +1067,63 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
         polygon = _mask_outline(interior, grid)
     return _Outline(polygon=polygon, rim_height=rim, rim_coverage=coverage, pixel=fine_pixel,
                     interior_low=interior, grid=grid, rim_points=rim_points)
+
+
+def _rim_guess(above: np.ndarray, region: np.ndarray, pixel: float) -> float:
+    """A high percentile of the heights above the floor around a region (its box and 5 cm): the rim, or the
+    top of the parts heaped in the bin."""
+    rows, cols = np.nonzero(region)
+    pad = int(np.ceil(0.05 / pixel))
+    box = above[max(rows.min() - pad, 0):rows.max() + pad + 1, max(cols.min() - pad, 0):cols.max() + pad + 1]
+    values = box[np.isfinite(box)]
+    return float(np.percentile(values, 95)) if len(values) > 20 else 0.5
+
+
+def _with_enclosed_pockets(image: _HeightImage, region: np.ndarray, plane: np.ndarray, *, level: float,
+                           noise: float) -> np.ndarray:
+    """The coarse region with the pockets that its walls enclose (_enclosed_pockets), so that the fine
+    outline image covers the whole opening of a bin that heaped parts split. Only measured walls enclose:
+    a shadow between two bins must not join them."""
+    above = _above(image, plane, image.top)
+    measured = np.isfinite(above)
+    with np.errstate(invalid="ignore"):
+        wall = _close(measured & (above >= level))
+        enclosing = wall & ~(above > _rim_guess(above, region, image.grid.pixel_size) + ENCLOSURE_SLACK)
+    return _fill_holes(_enclosed_pockets(region, enclosing, measured & ~wall, above, level=level, noise=noise))
+
+
+#: Wall cells this far above the rim guess (a robot arm crossing the wall, not a heap of parts) enclose no pocket.
+ENCLOSURE_SLACK = 0.05
+
+
+def _enclosed_pockets(interior: np.ndarray, wall: np.ndarray, below: np.ndarray, above: np.ndarray, *,
+                      level: float, noise: float) -> np.ndarray:
+    """The interior with the other pockets that the same walls enclose. Parts heaped above the wall level
+    (a full shallow tray) split a bin's opening into pockets, and the coarse basin is only one of them: the
+    pockets that the wall components touching the interior enclose (their holes) belong to it. Pockets
+    mostly lower than the floor (the support seen beside the bin) do not."""
+    num, labels = cv2.connectedComponents(wall.view(np.uint8), connectivity=8)
+    touching = np.zeros(num, dtype=bool)
+    touching[labels[_dilate(interior) & wall]] = True
+    touching[0] = False
+    if not touching.any():
+        return interior
+    walls = touching[labels]
+    pockets = _fill_holes(walls | interior) & ~walls & below & ~interior
+    if not pockets.any():
+        return interior
+    num_pockets, pocket_labels = cv2.connectedComponents(pockets.view(np.uint8), connectivity=4)
+    with np.errstate(invalid="ignore"):
+        low = (above < -max(0.4 * level, 2.0 * noise)).ravel()
+    low_share = np.bincount(pocket_labels.ravel(), weights=low, minlength=num_pockets) / np.maximum(
+        np.bincount(pocket_labels.ravel(), minlength=num_pockets), 1)
+    # A pocket holds at least one cell whose neighbours are all in it: a hole in the wall band itself (a
+    # dropout, a noisy cell on a thick wall) is no pocket, and would pull the interior's hull over the wall.
+    cored = np.zeros(num_pockets, dtype=bool)
+    cored[pocket_labels[_erode(pockets, 1)]] = True
+    keep = (low_share < 0.5) & cored
+    keep[0] = False
+    return interior | keep[pocket_labels]
 
 
 def _ray_cells(grid: Grid, origins: np.ndarray, directions: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -1406,7 +1468,8 @@ def _bin_detection(points: np.ndarray, image: _HeightImage, best: _Candidate, is
     grid = image.grid
     region_points = _region_points(image, best.region)
     plane, floor_rms = _refit_floor(region_points, best.plane, tolerance)
-    outline = _outline(points, grid, best.region, plane, level=level, noise=noise, rim_margin=rim_margin,
+    region = _with_enclosed_pockets(image, best.region, plane, level=level, noise=noise)
+    outline = _outline(points, grid, region, plane, level=level, noise=noise, rim_margin=rim_margin,
                        touches_edge=best.touches_edge, sample_points=image.points)
     if outline is not None and outline.rim_coverage >= MIN_RIM_COVERAGE:
         plane = _level_with_rim(region_points, plane, outline.rim_points, tolerance=tolerance)
