@@ -41,8 +41,9 @@ MAX_CELLS_PER_SIDE = 256
 MAX_PLANES = 10
 #: Bumped whenever detect_bin gives another result for the same points: training's frame cache keys on it
 #: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut; 3: the
-#: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets).
-DETECTION_VERSION = 3
+#: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets); 4: the support under a wall is
+#: looked for below the basin's contents (not the rim top beside it).
+DETECTION_VERSION = 4
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -670,7 +671,10 @@ def _support_under_wall(region: np.ndarray, image: _HeightImage, is_flat: np.nda
     inside the rim, below the floor, level with the table around the bin. They are no floor, and no part
     of the basin lies below its floor there."""
     pixel = image.grid.pixel_size
-    outside = ~region & is_flat & np.isfinite(image.mean)
+    # What the bin stands on lies below its contents; the flat rim tops beside the band (nearer than the
+    # support, at a steep view) are no support.
+    with np.errstate(invalid="ignore"):
+        outside = ~region & is_flat & (image.mean < np.nanmedian(image.mean[region]))
     if not outside.any():
         return np.zeros_like(region)
     inside = cv2.distanceTransform(np.pad(region, 1).view(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1] * pixel
