@@ -425,13 +425,19 @@ def test_the_table_seen_under_a_drafted_wall_is_no_floor(seed):
     under the walls that lean towards it, inside the rim and 7 cm below the floor. Counted as floor, the
     table there was the floor (-70 mm on both seeds before _support_under_wall); it lies level with the
     table around the bin, so it is left out, and the floor is found within 5 mm of the truth."""
+    fixed = dict(bin_style="drafted", draft_deg=12.0, foot_height=0.05, tilt_deg=26.0, support="table", robot=False,
+                 num_neighbours=0, num_clutter=0, sensor="phoxi-m", bin_depth=0.25, floor_fillet=0.0)
+    _assert_floor_found_in_simulated_cell(fixed, seed=seed, resolution=256)
+
+
+def _assert_floor_found_in_simulated_cell(fixed: dict, *, seed: int, resolution: int) -> None:
+    """Five washers dropped in a randomized cell with these factors fixed: a bin, its floor within 1 degree and
+    5 mm of the truth."""
     pytest.importorskip("pybullet")
     from binseg.simulation import simulate_scene
     from binseg.simulation.truth import read_bin_truth
 
-    fixed = dict(bin_style="drafted", draft_deg=12.0, foot_height=0.05, tilt_deg=26.0, support="table", robot=False,
-                 num_neighbours=0, num_clutter=0, sensor="phoxi-m", bin_depth=0.25, floor_fillet=0.0)
-    scan = simulate_scene(workpiece="washer", num_parts=5, seed=seed, resolution=256, scans_per_scene=1,
+    scan = simulate_scene(workpiece="washer", num_parts=5, seed=seed, resolution=resolution, scans_per_scene=1,
                           randomize=True, factors=fixed)[0]
     truth = read_bin_truth(scan)
     detection = detect_bin(scan.points)
@@ -446,23 +452,13 @@ def test_the_conveyor_seen_under_a_drafted_wall_is_no_floor(seed):
     a robot (the cell of u4/test/0-t_plate/000004): the belt under the wall, 7 cm below the floor, was the
     floor (68.7 mm low on both seeds), because the nearest flat cell outside the basin was the rim top, not
     the belt beyond it. The support is looked for below the basin's contents only."""
-    pytest.importorskip("pybullet")
-    from binseg.simulation import simulate_scene
-    from binseg.simulation.truth import read_bin_truth
-
     fixed = dict(scene_kind="bin", bin_style="drafted", bin_length=0.513, bin_width=0.448, bin_depth=0.242,
                  draft_deg=10.18, corner_radius=0.0087, floor_fillet=0.0, wall=0.024, rim_width=0.0218,
                  lip_height=0.0, num_ribs=0, foot_height=0.0486, sag=0.0, crush=0.0, notch_depth=0.0,
                  bin_yaw_deg=-1.21, support="conveyor", support_height=0.6227, num_neighbours=1, num_clutter=6,
                  robot=True, sensor="phoxi-l", standoff=1.681, tilt_deg=25.93, azimuth_deg=-178.87,
                  roll_deg=-92.13, aim_offset_x=0.0309, aim_offset_y=-0.0783)
-    scan = simulate_scene(workpiece="washer", num_parts=5, seed=seed, resolution=384, scans_per_scene=1,
-                          randomize=True, factors=fixed)[0]
-    truth = read_bin_truth(scan)
-    detection = detect_bin(scan.points)
-    angle, height = plane_errors(detection.floor_plane, truth["floor_plane"], truth["inner_rim_polygon_xy"])
-    assert detection.kind == "bin"
-    assert angle < 1.0 and height < 0.005
+    _assert_floor_found_in_simulated_cell(fixed, seed=seed, resolution=384)
 
 
 def test_the_floor_cut_widens_with_the_scans_noise():
