@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -230,6 +230,22 @@ if [[ $STEP == more || $STEP == all ]]; then
   cp "$DATA/stage9_last.pt" src/binseg/models/default.pt
 fi
 
+# Stage 10 (shipped; session 2026-12-18 #7, docs/MODEL.md): stage 9 trained 45 minutes more on frames of the
+# session's bin detection (DETECTION_VERSION 4) from its newest data (u4, u3, the boxes, u5, u6: 864 scans, so
+# the large flat parts of u3 have a larger share again), at a lower learning rate. Chosen on a fresh held-out set
+# (data/model/fresh, seeds 2100-2107).
+if [[ $STEP == refresh || $STEP == all ]]; then
+  FRESH=(t_plate gusset ring_screw random random_flat random_wire random random)
+  for i in "${!FRESH[@]}"; do randomized "fresh/$i-${FRESH[$i]}" "${FRESH[$i]}" $((2100 + i)) 8; done
+  REFRESH_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
+  "$BINSEG" train --view bin "${REFRESH_DATA[@]}" --out "$DATA/s10/run" --init-from "$DATA/stage9_last.pt" \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1e-4 --seed 7 \
+    --max-minutes "${MINUTES12:-45}" --num-threads "${THREADS:-2}"
+  # Shipped: the last epoch (72 of 73), calibrated on the run's validation scans, as for stage 9.
+  "$BINSEG" calibrate --model "$DATA/s10/run/last.pt" --data "${REFRESH_DATA[@]}" --out "$DATA/stage10_last.pt" --no-progress
+  cp "$DATA/stage10_last.pt" src/binseg/models/default.pt
+fi
+
 if [[ $STEP == finetune ]]; then
   # Stage 2 (not shipped, see docs/MODEL.md): fine-tune for real scans: floor around the bin, tilted bins,
   # other height spreads. Better on unseen parts and the real PhoXi scans, 1.1 points worse on the test set.
@@ -239,8 +255,8 @@ if [[ $STEP == finetune ]]; then
 fi
 
 if [[ $STEP == evaluate || $STEP == all ]]; then
-  for set in test unseen u/test u2/test u3/test u4/test u6/test; do
-    [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat, u6/test by step more
+  for set in test unseen u/test u2/test u3/test u4/test u6/test fresh; do
+    [ -d "$DATA/$set" ] || continue  # u3/test: made by step flat, u6/test by step more, fresh by step refresh
     "$BINSEG" evaluate --model src/binseg/models/default.pt --data "$DATA/$set"/* --out "$DATA/eval_${set//\//_}"
   done
   if [ -d ../shared/real/phoxi ]; then
