@@ -80,7 +80,7 @@ def test_point_margins_give_segment_labels_at_every_margin(rule_model):
             return np.asarray(points)[:, 0] < 0.05
 
     for region in (None, LeftHalf()):
-        segmenter = Segmenter.load(rule_model, decision_margin=0.0)
+        segmenter = Segmenter.load(rule_model, decision_margin=0.0, refine_edges=False)
         segmenter.cell = region
         eligible, difference = point_margins(segmenter, cloud)
         for margin in (-1.0, 0.0, 0.5, 1.0, 2.0):

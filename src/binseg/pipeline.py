@@ -19,6 +19,7 @@ from binseg.config import PreprocessConfig
 from binseg.filling import fill_holes, remove_spikes
 from binseg.framing import encode_heights, fit_frame, frame_channels
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
+from binseg.projection.edges import refine_edge_labels
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
 
 
@@ -215,7 +216,7 @@ class Segmentation:
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
                   config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None,
-                  decision_margin: float = 0.0) -> Segmentation:
+                  decision_margin: float = 0.0, refine_edges: bool = True) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, C, s, s) float32 network inputs -> (B, 2, s, s) logits (a torch model through
@@ -227,6 +228,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         the floor of the "floor" height input.
     floor_plane : the bin floor for the "floor" height input when no region is given (see preprocess).
     decision_margin : how much larger the workpiece logit must be (logits_to_frame_mask).
+    refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells nearest
+        them in height and place (projection.edges); False: every point its cell's label, as in the paper.
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
@@ -242,7 +245,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")
     frame_mask = logits_to_frame_mask(logits[0], decision_margin)
     middle = time.perf_counter()
-    frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points)
+    frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,
+                                                                refine_edges=refine_edges)
     end = time.perf_counter()
     timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
     num_missing = cloud.num_points - int(np.count_nonzero(cloud.is_valid))
@@ -252,15 +256,18 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
                         view=view, frame_logits=logits[0])
 
 
-def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, region,
-                                points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, region, points: np.ndarray, *,
+                                refine_edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame mask, cell mask, (N,) point labels) of a frame mask, limited to a region's interior (None: no
-    limit): cells and points outside it are background."""
+    limit): cells and points outside it are background. refine_edges: see segment_cloud."""
     cell_mask = frame_mask_to_cells(frame_mask, prepared)
     if region is not None:
         cell_mask = _keep_inside(region, cell_mask, prepared)
         frame_mask = prepared.framing.to_frame(cell_mask, fill_value=False)
     labels = mask_to_labels(cell_mask, prepared.depth_map)
+    if refine_edges:
+        decided = prepared.framing.from_frame(np.ones((prepared.framing.frame_size,) * 2, dtype=bool), fill_value=False)
+        labels = refine_edge_labels(labels, cell_mask, prepared.depth_map, prepared.filled, points, decided=decided)
     if region is not None:
         # Only workpiece points can change, so only they are tested (a tenth of the points, typically).
         candidates = np.flatnonzero(labels == WORKPIECE)

@@ -87,7 +87,7 @@ class Segmenter:
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
                  cell=None, localize: bool | None = False, decision_margin: float | None = None,
-                 track_bin: bool = True):
+                 track_bin: bool = True, refine_edges: bool = True):
         from binseg.localization.track import BinTracker
 
         self._predict_logits = predict_logits
@@ -103,6 +103,7 @@ class Segmenter:
             info.get("decision_margin", info.get("meta", {}).get("decision_margin", 0.0))
             if decision_margin is None else decision_margin)
         self.track_bin = bool(track_bin)
+        self.refine_edges = bool(refine_edges)
         self._tracker, self._tracker_lock = BinTracker(), threading.Lock()
         from binseg.projection import warm_up
 
@@ -116,7 +117,7 @@ class Segmenter:
              num_threads: int | None = None, pixel_size_rule: str | None = None,
              roi: tuple[float, float, float, float] | None = None, cell=None,
              localize: bool | None = None, decision_margin: float | None = None,
-             track_bin: bool = True) -> "Segmenter":
+             track_bin: bool = True, refine_edges: bool = True) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory), or "auto" (the
@@ -139,6 +140,8 @@ class Segmenter:
             else 0 (argmax).
         track_bin : when localizing, reuse the last detected bin while scans still show it where it was (the
             module docstring); False detects the bin in every scan.
+        refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells
+            nearest them in height and place (binseg.projection.edges); False: every point its cell's label.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -165,16 +168,18 @@ class Segmenter:
 
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
                                    pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
-                                   decision_margin=decision_margin, track_bin=track_bin)
+                                   decision_margin=decision_margin, track_bin=track_bin,
+                                   refine_edges=refine_edges)
         return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend, cell=cell,
-                   localize=localize, decision_margin=decision_margin, track_bin=track_bin)
+                   localize=localize, decision_margin=decision_margin, track_bin=track_bin,
+                   refine_edges=refine_edges)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "auto", num_threads: int | None = None,
                     pixel_size_rule: str | None = None,
                     roi: tuple[float, float, float, float] | None = None, cell=None,
                     localize: bool | None = None, decision_margin: float | None = None,
-                    track_bin: bool = True) -> "Segmenter":
+                    track_bin: bool = True, refine_edges: bool = True) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -201,7 +206,8 @@ class Segmenter:
                 with _torch_threads(num_threads):
                     return predict_logits(network, batch)
         return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend,
-                   cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin)
+                   cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin,
+                   refine_edges=refine_edges)
 
     def segment(self, points, *, region=None, track: bool | None = None) -> Segmentation:
         """Segment one cloud.
@@ -234,7 +240,7 @@ class Segmenter:
             floor_plane = located.floor_plane
         try:
             result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
-                                   decision_margin=self.decision_margin)
+                                   decision_margin=self.decision_margin, refine_edges=self.refine_edges)
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
@@ -267,14 +273,15 @@ class Segmenter:
             wide_roi = (float(low[0]), float(high[0]), float(low[1]), float(high[1]))
             try:
                 result = segment_cloud(cloud, self._predict_logits, replace(config, roi=wide_roi),
-                                       floor_plane=located.floor_plane, decision_margin=self.decision_margin)
+                                       floor_plane=located.floor_plane, decision_margin=self.decision_margin,
+                                       refine_edges=self.refine_edges)
                 return replace(result, view=f"the located bin + {WIDE_VIEW_MARGIN:g} m (the whole view does not "
                                             "fit the frame)")
             except FrameFitError:
                 pass
         largest = max(PIXEL_SIZE_CHOICES)
         result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed"),
-                               decision_margin=self.decision_margin)
+                               decision_margin=self.decision_margin, refine_edges=self.refine_edges)
         return replace(result, view=f"the centre {config.frame_size * largest:g} m of the view (it does not fit the "
                                     "frame and no bin was found)")
 
@@ -335,10 +342,15 @@ def _check_margin(margin) -> float:
 
 
 def add_decision_arguments(parser) -> None:
-    """--decision-margin (default: the model's calibrated margin), for segment and evaluate."""
+    """--decision-margin (default: the model's calibrated margin) and --no-refine-edges, for segment and
+    evaluate."""
     parser.add_argument("--decision-margin", type=float, default=None, metavar="LOGITS",
                         help="call a pixel workpiece where its logit exceeds the background's by more than this "
                              "(default: the margin the model was calibrated with by `binseg calibrate`, else 0)")
+    parser.add_argument("--no-refine-edges", dest="refine_edges", action="store_false",
+                        help="give every point its pixel's label, as the paper does (default: the points of "
+                             "pixels on the mask's edges take the label of the neighbouring pixels nearest them "
+                             "in height)")
 
 
 def _auto_backend(loaded) -> str:
@@ -436,7 +448,7 @@ def _run_segment(args) -> int:
                                pixel_size_rule="auto" if args.pixel_size_auto else None,
                                roi=tuple(args.roi) if args.roi is not None else None,
                                cell=args.cell, localize=args.localize, decision_margin=args.decision_margin,
-                               track_bin=args.track_bin)
+                               track_bin=args.track_bin, refine_edges=args.refine_edges)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)

@@ -45,7 +45,9 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     """(eligible (N,) bool, difference (N,) float32) for one cloud run through segmenter as `segment` runs it:
     difference = workpiece minus background logit of each point's pixel, eligible = points that a large
     enough difference would make workpiece (in the frame, inside the region when there is one). The labels
-    at margin m are then exactly eligible & (difference > m) (tests check this against Segmenter)."""
+    at margin m are then exactly eligible & (difference > m) (tests check this against a Segmenter with
+    refine_edges=False: the margin decides pixels, and is chosen on the labels the pixels give their points,
+    before the points of edge pixels are refined)."""
     from binseg.pipeline import frame_mask_to_region_labels
 
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it

@@ -14,7 +14,8 @@ def _run_evaluate(args) -> int:
     from binseg.segment import Segmenter
 
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
-                               localize=args.localize, decision_margin=args.decision_margin)
+                               localize=args.localize, decision_margin=args.decision_margin,
+                               refine_edges=args.refine_edges)
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "
