@@ -1,6 +1,7 @@
 """The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
 
     .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx] [--track]
+        [--no-refine-edges]
 
 Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
 would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
@@ -40,10 +41,12 @@ def main() -> None:
     from binseg.segment import Segmenter
 
     segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
-                               decision_margin=args.decision_margin, track_bin=args.track)
+                               decision_margin=args.decision_margin, track_bin=args.track,
+                               refine_edges=args.refine_edges)
     scans = read_dataset_scans(args.data)
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
-          f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}\n")
+          f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}; edge points refined: "
+          f"{segmenter.refine_edges}\n")
     print("| scan | points | workpiece share | background IoU | workpiece IoU | mean IoU | ms |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     total = np.zeros((2, 2), dtype=np.int64)

@@ -7,6 +7,7 @@ with the ratios loaded / idle and new / old.
 
     .venv/bin/python benchmarks/segment.py [--model M] [--repeats 20] [--load-repeats 100] [--skip-fcn]
         [--skip-load]
+    (columns: ' detect' finds the bin in every scan, ' plain' leaves the edge points unrefined)
 """
 
 from __future__ import annotations
@@ -120,8 +121,9 @@ def main() -> None:
     for backend in ("torch", "onnx"):  # each named: the default, auto, is onnx where onnxruntime is installed
         # The default tracks the bin (a detection in the first scan, a check in each later one); "detect" finds
         # it afresh in every scan (track_bin=False), as a scan of a new cell or a moved bin costs.
-        for name, track in (("", True), (" detect", False)):
-            segmenter = Segmenter.load(args.model, backend=backend, track_bin=track)
+        # " plain": every point its pixel's label (refine_edges=False), for what the edge refinement costs.
+        for name, track, refine in (("", True, True), (" detect", False, True), (" plain", True, False)):
+            segmenter = Segmenter.load(args.model, backend=backend, track_bin=track, refine_edges=refine)
             results[backend + name] = time_segmenter(segmenter, points, args.repeats)
     info = segmenter.info
     print(f"model: {info.get('arch')} {info.get('hyper')} frame {segmenter.preprocess_config.frame_size}, "
@@ -136,6 +138,11 @@ def main() -> None:
         print(f"{backend}: whole pipeline {total:.1f} ms = {total / PAPER_MS:.2f}x the paper's 80 ms network-only "
               f"GPU time (target < 100 ms on this CPU: {'met' if total < 100 else 'NOT met'})")
     print(f"localization (as the model recommends): {'on' if segmenter.localize else 'off'}")
+    for backend in ("torch", "onnx"):
+        refined, plain = results[backend], results[backend + " plain"]
+        print(f"{backend}: edge points refined (the default) / every point its pixel's label: back to points "
+              f"{refined['back_map']:.1f} / {plain['back_map']:.1f} ms, whole pipeline "
+              f"{refined['segment_total'] / plain['segment_total']:.2f}x")
     if args.compare_model is not None:
         # Each model as `segment` runs it (its own localization recommendation), one after the other, same scan.
         from binseg.localization import Cell, detect_bin

@@ -54,16 +54,48 @@ def refine_edge_labels(labels: np.ndarray, cell_mask: np.ndarray, depth_map: Dep
     dz^2 / 2 height_scale^2), d from the point to each cell's centre and height); other points keep theirs.
     """
     grid = depth_map.grid
-    rows_total, cols_total = grid.shape
     mask = np.asarray(cell_mask, dtype=bool)
     decided = np.ones(mask.shape, dtype=bool) if decided is None else np.asarray(decided, dtype=bool)
     edges = edge_cells(mask, decided)
-    point_cell = depth_map.point_cell
-    projected = np.flatnonzero(point_cell >= 0)
-    chosen = projected[edges.ravel()[point_cell[projected]]]
+    # One gather over the points: the cell -1 of a point not projected picks the False appended.
+    chosen = np.flatnonzero(np.append(edges.ravel(), False)[depth_map.point_cell])
     refined = np.array(labels, dtype=np.uint8, copy=True)
     if not len(chosen):
         return refined
+    # Heights padded by one cell all round, undecided and outside cells infinitely far in height (no weight):
+    # each neighbour is one flat offset from the point's own padded cell.
+    cols_padded = grid.shape[1] + 2
+    padded_height = np.full((grid.shape[0] + 2, cols_padded), np.inf, np.float32)
+    padded_height[1:-1, 1:-1] = np.where(decided, heights, np.inf)
+    padded_mask = np.zeros(padded_height.shape, dtype=bool)
+    padded_mask[1:-1, 1:-1] = mask
+    padded_height, padded_mask = padded_height.ravel(), padded_mask.ravel()
+    rows, cols = np.divmod(depth_map.point_cell[chosen], grid.shape[1])
+    own = (rows + 1) * cols_padded + cols + 1
+    flat = np.asarray(points).reshape(-1, 3)[chosen]
+    # Offsets from the own cell's centre, in cells (the distance terms separate into x and y).
+    x_cell, y_cell = grid.cell_centres()
+    dx = (flat[:, 0] - x_cell[cols].astype(np.float32)) / grid.pixel_size
+    dy = (flat[:, 1] - y_cell[rows].astype(np.float32)) / grid.pixel_size
+    z = flat[:, 2].astype(np.float32)
+    xy_term = np.float32(1.0 / (2.0 * distance_scale ** 2))
+    z_term = np.float32(1.0 / (2.0 * height_scale ** 2))
+    x_part = [(dx - step) ** 2 * xy_term for step in (-1, 0, 1)]
+    y_part = [(dy - step) ** 2 * xy_term for step in (-1, 0, 1)]
+    exponents = np.empty((len(_NEIGHBOURS), len(chosen)), np.float32)
+    is_workpiece = np.empty((len(_NEIGHBOURS), len(chosen)), dtype=bool)
+    for k, (dr, dc) in enumerate(_NEIGHBOURS):
+        neighbour = own + (dr * cols_padded + dc)
+        with np.errstate(invalid="ignore", over="ignore"):
+            exponents[k] = x_part[dc + 1] + y_part[dr + 1] + (z - padded_height[neighbour]) ** 2 * z_term
+        is_workpiece[k] = padded_mask[neighbour]
+    # Shifted by each point's smallest exponent (its own cell is always decided and finite), so a point far
+    # in height from all its neighbours (a flying pixel) still follows the nearest of them rather than
+    # underflowing to no weight at all.
+    weight = np.exp(-(exponents - exponents.min(axis=0)))
+    share = (weight * is_workpiece).sum(axis=0) / weight.sum(axis=0)
+    refined[chosen] = np.where(share > 0.5, WORKPIECE, BACKGROUND)
+    return refined
     rows, cols = np.divmod(point_cell[chosen], cols_total)
     xs, ys = grid.cell_centres()
     flat = np.asarray(points).reshape(-1, 3)
