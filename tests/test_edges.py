@@ -100,3 +100,33 @@ def test_with_the_true_mask_the_refined_points_have_fewer_errors_on_a_toy_bin():
     assert refined_errors < 0.2 * plain_errors, (plain_errors, refined_errors)
     changed = refined != plain
     assert edge_cells(mask).ravel()[depth_map.point_cell[changed]].all()
+
+
+def test_segment_cloud_refines_the_edges_of_an_exact_network_and_keeps_the_crop_background():
+    # An oracle network (its logits are the true frame labels) on the toy bin at 4 mm pixels, in a frame of
+    # 64 pixels that crops the 101 x 76 grid: refining its edges must leave fewer wrong points, change points
+    # of edge cells only, and leave every point cropped out of the frame background.
+    from binseg.config import PreprocessConfig
+    from binseg.pipeline import preprocess, segment_cloud
+
+    cloud = make_toy_scene(seed=3, num_parts=8, spacing=0.001, dropout=0.0)
+    config = PreprocessConfig(pixel_size=0.004, pixel_size_rule="fixed", frame_size=64, fill_kernel=3)
+    truth_frame = preprocess(cloud, config).frame_labels
+
+    def oracle(batch):
+        return np.stack([truth_frame != WORKPIECE, truth_frame == WORKPIECE]).astype(np.float32)[None]
+
+    plain = segment_cloud(cloud, oracle, config, refine_edges=False)
+    refined = segment_cloud(cloud, oracle, config)
+    assert np.array_equal(plain.cell_mask, refined.cell_mask)
+    projected = plain.prepared.depth_map.point_cell >= 0
+    in_frame = np.zeros(len(cloud.points), dtype=bool)
+    framing = plain.prepared.framing
+    decided = framing.from_frame(np.ones((64, 64), dtype=bool), fill_value=False).ravel()
+    in_frame[projected] = decided[plain.prepared.depth_map.point_cell[projected]]
+    plain_errors = int(((plain.labels != cloud.labels) & in_frame).sum())
+    refined_errors = int(((refined.labels != cloud.labels) & in_frame).sum())
+    assert refined_errors < 0.2 * plain_errors, (plain_errors, refined_errors)
+    assert (cloud.labels[~in_frame] == WORKPIECE).any() and (refined.labels[~in_frame] == BACKGROUND).all()
+    changed = refined.labels != plain.labels
+    assert changed.any() and edge_cells(plain.cell_mask).ravel()[plain.prepared.depth_map.point_cell[changed]].all()
