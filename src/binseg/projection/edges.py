@@ -32,15 +32,17 @@ def edge_cells(cell_mask: np.ndarray, decided: np.ndarray | None = None) -> np.n
     mask = np.asarray(cell_mask, dtype=bool)
     decided = np.ones(mask.shape, dtype=bool) if decided is None else np.asarray(decided, dtype=bool)
     square = np.ones((3, 3), np.uint8)
-    any_workpiece = cv2.dilate((mask & decided).view(np.uint8), square, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    any_background = cv2.dilate((~mask & decided).view(np.uint8), square, borderType=cv2.BORDER_CONSTANT,
-                                borderValue=0)
-    return decided & (any_workpiece > 0) & (any_background > 0)
+
+    def near(cells):
+        return cv2.dilate(cells.view(np.uint8), square, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+
+    return decided & near(mask & decided) & near(~mask & decided)
 
 
 def refine_edge_labels(labels: np.ndarray, cell_mask: np.ndarray, depth_map: DepthMap, heights: np.ndarray,
                        points: np.ndarray, *, decided: np.ndarray | None = None,
-                       height_scale: float = EDGE_HEIGHT_SCALE, distance_scale: float = EDGE_DISTANCE_SCALE) -> np.ndarray:
+                       height_scale: float = EDGE_HEIGHT_SCALE,
+                       distance_scale: float = EDGE_DISTANCE_SCALE) -> np.ndarray:
     """Point labels with the points of edge cells relabelled by their neighbourhood.
 
     labels : (N,) uint8 point labels as mask_to_labels gives them (each point its cell's label).
@@ -92,27 +94,6 @@ def refine_edge_labels(labels: np.ndarray, cell_mask: np.ndarray, depth_map: Dep
     # Shifted by each point's smallest exponent (its own cell is always decided and finite), so a point far
     # in height from all its neighbours (a flying pixel) still follows the nearest of them rather than
     # underflowing to no weight at all.
-    weight = np.exp(-(exponents - exponents.min(axis=0)))
-    share = (weight * is_workpiece).sum(axis=0) / weight.sum(axis=0)
-    refined[chosen] = np.where(share > 0.5, WORKPIECE, BACKGROUND)
-    return refined
-    rows, cols = np.divmod(point_cell[chosen], cols_total)
-    xs, ys = grid.cell_centres()
-    flat = np.asarray(points).reshape(-1, 3)
-    px, py, pz = (flat[chosen, axis].astype(np.float64) for axis in range(3))
-    xy_term = 1.0 / (2.0 * (distance_scale * grid.pixel_size) ** 2)
-    z_term = 1.0 / (2.0 * height_scale ** 2)
-    exponents = np.full((len(_NEIGHBOURS), len(chosen)), np.inf)
-    is_workpiece = np.zeros((len(_NEIGHBOURS), len(chosen)), dtype=bool)
-    for k, (dr, dc) in enumerate(_NEIGHBOURS):
-        r, c = rows + dr, cols + dc
-        inside = (r >= 0) & (r < rows_total) & (c >= 0) & (c < cols_total)
-        r, c = np.clip(r, 0, rows_total - 1), np.clip(c, 0, cols_total - 1)
-        exponent = ((px - xs[c]) ** 2 + (py - ys[r]) ** 2) * xy_term + (pz - heights[r, c]) ** 2 * z_term
-        exponents[k] = np.where(inside & decided[r, c] & np.isfinite(exponent), exponent, np.inf)
-        is_workpiece[k] = mask[r, c]
-    # Shifted by each point's smallest exponent, so a point far in height from all its neighbours (a flying
-    # pixel) still follows the nearest of them rather than underflowing to no weight at all.
     weight = np.exp(-(exponents - exponents.min(axis=0)))
     share = (weight * is_workpiece).sum(axis=0) / weight.sum(axis=0)
     refined[chosen] = np.where(share > 0.5, WORKPIECE, BACKGROUND)
