@@ -21,7 +21,7 @@ from binseg.segment import Segmenter  # noqa: E402
 from binseg.training.dataset import ScanSource  # noqa: E402
 from binseg.io.layout import Scan  # noqa: E402
 from binseg.types import BACKGROUND, WORKPIECE, PointCloud  # noqa: E402
-from height_rule import box_scene, save_height_rule_checkpoint  # noqa: E402
+from height_rule import PIXEL, box_scene, save_height_rule_checkpoint  # noqa: E402
 
 TALL, LOW = (0.010, 0.040, 0.050, 0.076), (0.060, 0.084, 0.010, 0.030)
 
@@ -89,6 +89,25 @@ def test_point_margins_give_segment_labels_at_every_margin(rule_model):
             assert np.array_equal(eligible & (difference > margin), expected == WORKPIECE), (region, margin)
         if region is not None:
             assert not eligible[cloud.points[:, 0] >= 0.05].any()
+
+
+def test_labels_at_margins_are_segment_labels_with_and_without_edge_refinement(rule_model):
+    from binseg.evaluation.calibrate import labels_at_margins
+
+    # A second sample of the scene shifted by 0.6 cells: the boxes' edge cells then hold floor points too,
+    # which the refinement moves, so the two rules give different labels.
+    single, _ = _two_box_scene()
+    points = np.concatenate([single.points, single.points + np.float32([0.6 * PIXEL, 0.6 * PIXEL, 0.0])])
+    cloud = PointCloud(points, labels=np.concatenate([single.labels, single.labels]))
+    margins = (-1.0, 0.0, 0.5, 1.0, 2.0)
+    swept = {}
+    for refine in (True, False):
+        segmenter = Segmenter.load(rule_model, decision_margin=0.0, refine_edges=refine)
+        swept[refine] = list(labels_at_margins(segmenter, cloud, margins))
+        for margin, labels in zip(margins, swept[refine]):
+            segmenter.decision_margin = margin
+            assert np.array_equal(labels, segmenter(cloud.points)), (refine, margin)
+    assert any(not np.array_equal(a, b) for a, b in zip(swept[True], swept[False]))
 
 
 def test_calibration_picks_the_smallest_margin_between_the_boxes(rule_model, tmp_path):

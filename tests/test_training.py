@@ -244,8 +244,8 @@ def test_short_training_run_beats_a_constant_predictor(toy_data, tmp_path):
     assert loaded.preprocess == PREPROCESS and loaded.meta["training"]["train"]["num_scans"] == 27
     assert loaded.meta["best_val_loss"] < 0.69  # below the loss of a 50/50 guess, ln 2
     # best.pt is calibrated on the 3 validation scans: its margin is the table's best, and the table's figures
-    # are what segment gives at each margin (pooled point confusion of the labelled points, computed here), with
-    # every point its pixel's label: the margin decides pixels, before edge points are refined.
+    # are what segment gives at each margin (pooled point confusion of the labelled points, computed here), edge
+    # points refined as segment refines them.
     from binseg.evaluation.metrics import point_truth
     from binseg.segment import Segmenter
 
@@ -256,7 +256,7 @@ def test_short_training_run_beats_a_constant_predictor(toy_data, tmp_path):
     assert loaded.meta["decision_margin"] == max(table, key=lambda m: (table[m], -m))
     val_scans = [source.read() for source in frames.list_scan_sources([toy_data[0]]) if source.key in val_keys]
     for margin in (0.0, loaded.meta["decision_margin"]):
-        segmenter = Segmenter.from_loaded(loaded, decision_margin=margin, track_bin=False, refine_edges=False)
+        segmenter = Segmenter.from_loaded(loaded, decision_margin=margin, track_bin=False)
         pooled = sum(confusion_matrix(segmenter.segment(scan.points).labels.reshape(-1),
                                       point_truth(scan.to_cloud())) for scan in val_scans)
         assert mean_iou(pooled) == pytest.approx(table[margin], abs=1e-5)

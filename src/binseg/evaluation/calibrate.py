@@ -45,9 +45,8 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     """(eligible (N,) bool, difference (N,) float32) for one cloud run through segmenter as `segment` runs it:
     difference = workpiece minus background logit of each point's pixel, eligible = points that a large
     enough difference would make workpiece (in the frame, inside the region when there is one). The labels
-    at margin m are then exactly eligible & (difference > m) (tests check this against a Segmenter with
-    refine_edges=False: the margin decides pixels, and is chosen on the labels the pixels give their points,
-    before the points of edge pixels are refined)."""
+    at margin m are then exactly eligible & (difference > m) for a Segmenter that does not refine edge points
+    (tests check this against Segmenter; labels_at_margins covers both)."""
     from binseg.pipeline import frame_mask_to_region_labels
 
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
@@ -65,6 +64,25 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     return eligible, point_difference
 
 
+def labels_at_margins(segmenter, cloud, margins):
+    """Yield the (N,) uint8 point labels `segment` gives the cloud at each margin, from one network run.
+    Without edge refinement the labels at every margin come from one per-point logit difference
+    (point_margins); with it (the default), each margin's pixel mask is taken back to the points as
+    pipeline.segment_cloud takes it, edge points refined, so the margin is chosen for the labels users get."""
+    if not getattr(segmenter, "refine_edges", False):
+        eligible, difference = point_margins(segmenter, cloud)
+        for margin in margins:
+            yield (eligible & (difference > margin)).astype(np.uint8)
+        return
+    from binseg.pipeline import frame_mask_to_region_labels, logits_to_frame_mask
+
+    result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
+    for margin in margins:
+        frame_mask = logits_to_frame_mask(result.frame_logits, float(margin))
+        yield frame_mask_to_region_labels(frame_mask, result.prepared, result.region, cloud.points,
+                                          refine_edges=True)[2]
+
+
 def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = False) -> Calibration:
     """The margin (of `margins`) that maximizes the mean IoU of the labelled points over all `sources`
     (ScanSource list, binseg.training.dataset), pooled as benchmarks and evaluate pool them."""
@@ -79,10 +97,9 @@ def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = Fa
         if scan.labels is None:
             raise InputError(f"scan {source.key} has no labels; calibration needs ground truth for every scan")
         cloud = scan.to_cloud()
-        eligible, difference = point_margins(segmenter, cloud)
         truth = point_truth(cloud)
-        for k, margin in enumerate(margins):
-            totals[k] += confusion_matrix((eligible & (difference > margin)).astype(np.uint8), truth)
+        for k, labels in enumerate(labels_at_margins(segmenter, cloud, margins)):
+            totals[k] += confusion_matrix(labels, truth)
     table = []
     for margin, total in zip(margins, totals):
         table.append((float(margin), mean_iou(total), float(iou_per_class(total)[WORKPIECE])))
