@@ -241,9 +241,13 @@ if [[ $STEP == refresh || $STEP == all ]]; then
   "$BINSEG" train --view bin "${REFRESH_DATA[@]}" --out "$DATA/s10/run" --init-from "$DATA/stage9_last.pt" \
     --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1e-4 --seed 7 \
     --max-minutes "${MINUTES12:-45}" --num-threads "${THREADS:-2}"
-  # Shipped: the last epoch (72 of 73), calibrated on the run's validation scans, as for stage 9.
+  # The last epoch (72 of 73), calibrated on the run's validation scans, as for stage 9.
   "$BINSEG" calibrate --model "$DATA/s10/run/last.pt" --data "${REFRESH_DATA[@]}" --out "$DATA/stage10_last.pt" --no-progress
-  cp "$DATA/stage10_last.pt" src/binseg/models/default.pt
+  # Shipped (session 2026-12-18 #8, docs/MODEL.md "Frame 288"): the same weights run on 288-pixel frames (finer
+  # pixels for the same bin), calibrated again at that frame on the same validation scans.
+  "$BINSEG" calibrate --model "$DATA/s10/run/last.pt" --data "${REFRESH_DATA[@]}" --frame-size 288 \
+    --out "$DATA/stage10_f288.pt" --no-progress
+  cp "$DATA/stage10_f288.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then

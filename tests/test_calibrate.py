@@ -4,6 +4,7 @@ cell's standardized height, so a margin m calls workpiece exactly the cells whos
 above m; on a floor with a tall and a low box, the margins between the boxes' standardized heights keep the
 tall box only."""
 
+import importlib.util
 import json
 
 import numpy as np
@@ -146,6 +147,29 @@ def test_calibration_picks_the_smallest_margin_between_the_boxes(rule_model, tmp
     report = json.loads((tmp_path / "seg0" / "report.json").read_text())
     assert report["model"]["decision_margin"] == 0.0
     assert report["counts"]["workpiece_points"] > int((cloud.labels == WORKPIECE).sum())
+
+
+def test_calibrate_sets_the_frame_the_model_runs_on(rule_model, tmp_path, capsys):
+    # --frame-size: the checkpoint then runs on frames of that side, in torch and onnx alike, and its margin was
+    # measured at it; a side that is no multiple of 32 is refused before anything is written.
+    cloud, _ = _two_box_scene()
+    data = tmp_path / "data"
+    layout.write_dataset_info(data, {"source": "test"})
+    layout.write_scan(data, 0, Scan(name="two_boxes", points=cloud.points, labels=cloud.labels, meta={}))
+    base = load_checkpoint(rule_model).preprocess.frame_size
+    out = tmp_path / "framed.pt"
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
+                 "--frame-size", str(base + 32), "--no-progress"]) == 0
+    assert load_checkpoint(out).preprocess.frame_size == base + 32
+    backends = ("torch", "onnx") if importlib.util.find_spec("onnxruntime") else ("torch",)
+    for backend in backends:
+        result = Segmenter.load(out, backend=backend).segment(cloud.points)
+        assert result.frame_mask.shape == (base + 32, base + 32), backend
+        assert np.array_equal(result.labels, cloud.labels), backend
+    bad = tmp_path / "bad.pt"
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(bad), "--all-scans",
+                 "--frame-size", "50", "--no-progress"]) == 2
+    assert "frame size" in capsys.readouterr().err and not bad.exists()
 
 
 def test_bad_margins_are_refused(rule_model, capsys):

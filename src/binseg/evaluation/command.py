@@ -3,9 +3,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
-from binseg._checks import InputError
+from binseg._checks import InputError, check_frame_size
 from binseg.segment import BACKENDS, add_decision_arguments, add_localize_arguments
 
 
@@ -33,6 +34,11 @@ def _run_calibrate(args) -> int:
     if args.model.suffix.lower() == ".onnx":
         raise InputError(f"model {args.model} is an ONNX file; calibrate the .pt checkpoint, then `binseg export` it")
     loaded = load_checkpoint(args.model)
+    if args.frame_size is not None:
+        # The network is fully convolutional (trained on crops): the frame it runs on at inference is a choice of
+        # the deployment, made here so the margin is measured at it and both travel in the checkpoint.
+        loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
+            loaded.preprocess, frame_size=check_frame_size(args.frame_size)))
     sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
     segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
                                       decision_margin=0.0)
@@ -81,6 +87,9 @@ def register(subparsers) -> None:
     parser.add_argument("--all-scans", action="store_true",
                         help="calibrate on every scan of --data instead (held-out scans the model never trained on)")
     parser.add_argument("--out", type=Path, required=True, help="calibrated checkpoint to write (may be --model)")
+    parser.add_argument("--frame-size", type=int, default=None, metavar="PIXELS",
+                        help="run the network on frames of this side (a multiple of 32) from now on, and calibrate at "
+                             "it: the pixel size rule then fits the bin to this frame (default: the checkpoint's)")
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     parser.add_argument("--cell", type=Path, default=None, help="cell.json from `binseg cell`, as in segment")
     add_localize_arguments(parser)
