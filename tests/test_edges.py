@@ -1,7 +1,10 @@
 """Stage 5 at the mask's edges (binseg.projection.edges): points of edge cells take the label of the cells
 nearest them in height and place; every other point keeps its cell's label."""
 
+import json
+
 import numpy as np
+import pytest
 
 from binseg.projection import cloud_to_depth, labels_to_cells, mask_to_labels
 from binseg.projection.edges import edge_cells, refine_edge_labels
@@ -130,3 +133,25 @@ def test_segment_cloud_refines_the_edges_of_an_exact_network_and_keeps_the_crop_
     assert (cloud.labels[~in_frame] == WORKPIECE).any() and (refined.labels[~in_frame] == BACKGROUND).all()
     changed = refined.labels != plain.labels
     assert changed.any() and edge_cells(plain.cell_mask).ravel()[plain.prepared.depth_map.point_cell[changed]].all()
+
+
+def test_segment_command_reports_the_rule_and_no_refine_edges_gives_the_paper_labels(tmp_path):
+    # The shipped model on a toy bin, through `binseg segment`: the report says which rule labelled the points,
+    # and --no-refine-edges gives every point its pixel's label (the labels then follow the mask exactly).
+    pytest.importorskip("torch")
+    from binseg.cli import main
+    from binseg.segment import Segmenter
+
+    cloud = make_toy_scene(seed=5, num_parts=6, spacing=0.001, dropout=0.0)
+    npy = tmp_path / "scan.npy"
+    np.save(npy, cloud.points)
+    written = {}
+    for flag in ([], ["--no-refine-edges"]):
+        out = tmp_path / ("plain" if flag else "refined")
+        assert main(["segment", str(npy), "--out", str(out), "--no-localize", *flag]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["model"]["refine_edges"] is (not flag)
+        written[bool(flag)] = np.load(out / "labels.npy")
+    result = Segmenter.load(None, localize=False, refine_edges=False).segment(cloud.points)
+    assert np.array_equal(written[True], mask_to_labels(result.cell_mask, result.prepared.depth_map))
+    assert not np.array_equal(written[True], written[False])

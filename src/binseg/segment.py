@@ -424,7 +424,8 @@ def _segment_points(segmenter: Segmenter, points: np.ndarray, out: Path, start: 
     timings = {"load": load_ms, **{k: v for k, v in result.timings_ms.items() if k != "segment_total"}}
     write_start = time.perf_counter()
     outputs = segmentation_outputs(points, result, input_name=input_name,
-                                   model_info=dict(segmenter.info, decision_margin=segmenter.decision_margin),
+                                   model_info=dict(segmenter.info, decision_margin=segmenter.decision_margin,
+                                                   refine_edges=segmenter.refine_edges),
                                    timings_ms=timings)
     report = outputs.pop(SEGMENT_FILES["report"])
     write_outputs(out, outputs)
