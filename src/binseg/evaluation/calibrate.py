@@ -69,7 +69,7 @@ def labels_at_margins(segmenter, cloud, margins):
     Without edge refinement the labels at every margin come from one per-point logit difference
     (point_margins); with it (the default), each margin's pixel mask is taken back to the points as
     pipeline.segment_cloud takes it, edge points refined, so the margin is chosen for the labels users get."""
-    if not getattr(segmenter, "refine_edges", False):
+    if not segmenter.refine_edges:
         eligible, difference = point_margins(segmenter, cloud)
         for margin in margins:
             yield (eligible & (difference > margin)).astype(np.uint8)
