@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # frame288 | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -248,6 +248,17 @@ if [[ $STEP == refresh || $STEP == all ]]; then
   "$BINSEG" calibrate --model "$DATA/s10/run/last.pt" --data "${REFRESH_DATA[@]}" --frame-size 288 \
     --out "$DATA/stage10_f288.pt" --no-progress
   cp "$DATA/stage10_f288.pt" src/binseg/models/default.pt
+fi
+
+# Stage 11 (shipped; session 2026-12-18 #8, docs/MODEL.md): stage 10 on 288-pixel frames, trained 40 minutes more
+# on frames prepared at 288 (the same data and split seed), its last epoch calibrated on the run's validation scans.
+if [[ $STEP == frame288 || $STEP == all ]]; then
+  FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
+  "$BINSEG" train --view bin "${FRAME_DATA[@]}" --out "$DATA/s11/run" --init-from "$DATA/stage10_f288.pt" \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1e-4 --seed 7 \
+    --max-minutes "${MINUTES13:-40}" --num-threads "${THREADS:-2}"
+  "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --out "$DATA/stage11_last.pt" --no-progress
+  cp "$DATA/stage11_last.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then
