@@ -45,8 +45,7 @@ def main() -> None:
         truth = point_truth(cloud)
         plain += confusion_matrix(result.labels.reshape(-1), truth)
         prepared = result.prepared
-        size = prepared.framing.frame_size
-        decided = prepared.framing.from_frame(np.ones((size, size), dtype=bool), fill_value=False)
+        decided = prepared.framing.cells_in_frame()
         for height, distance in pairs:
             start = time.perf_counter()
             labels = refine_edge_labels(result.labels.reshape(-1), result.cell_mask, prepared.depth_map,

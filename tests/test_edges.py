@@ -126,6 +126,7 @@ def test_segment_cloud_refines_the_edges_of_an_exact_network_and_keeps_the_crop_
     in_frame = np.zeros(len(cloud.points), dtype=bool)
     framing = plain.prepared.framing
     decided = framing.from_frame(np.ones((64, 64), dtype=bool), fill_value=False).ravel()
+    assert np.array_equal(decided, framing.cells_in_frame().ravel())
     in_frame[projected] = decided[plain.prepared.depth_map.point_cell[projected]]
     plain_errors = int(((plain.labels != cloud.labels) & in_frame).sum())
     refined_errors = int(((refined.labels != cloud.labels) & in_frame).sum())

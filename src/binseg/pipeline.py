@@ -266,9 +266,8 @@ def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, 
         frame_mask = prepared.framing.to_frame(cell_mask, fill_value=False)
     labels = mask_to_labels(cell_mask, prepared.depth_map)
     if refine_edges:
-        size = prepared.framing.frame_size
-        decided = prepared.framing.from_frame(np.ones((size, size), dtype=bool), fill_value=False)
-        labels = refine_edge_labels(labels, cell_mask, prepared.depth_map, prepared.filled, points, decided=decided)
+        labels = refine_edge_labels(labels, cell_mask, prepared.depth_map, prepared.filled, points,
+                                    decided=prepared.framing.cells_in_frame())
     if region is not None:
         # Only workpiece points can change, so only they are tested (a tenth of the points, typically).
         candidates = np.flatnonzero(labels == WORKPIECE)

@@ -236,5 +236,12 @@ class Framing:
         """(s_r, s_r) bool: frame pixels that hold a grid cell (False = padding)."""
         return self.to_frame(np.ones(self.grid_shape, dtype=bool), fill_value=False)
 
+    def cells_in_frame(self) -> np.ndarray:
+        """(rows, cols) bool: grid cells the frame holds (False = cropped away)."""
+        frame_rows, frame_cols, grid_rows, grid_cols = self._overlap()
+        out = np.zeros(self.grid_shape, dtype=bool)
+        out[grid_rows, grid_cols] = True
+        return out
+
     def to_json(self) -> dict:
         return {"grid_shape": list(self.grid_shape), "frame_size": self.frame_size, "offset": list(self.offset)}
