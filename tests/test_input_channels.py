@@ -364,7 +364,7 @@ def test_rotation_does_not_make_a_wall_of_the_grid_edge():
     labels = np.where(is_grid, 0, 255).astype(np.uint8)
     rotate = frames.Augmentation(scale=0.1, noise_std=0.0, dropout=0.0)
     for seed in range(4):
-        out, out_labels, slope_grid = frames.augment_frame_and_grid(frame, labels, is_grid,
+        out, out_labels, slope_grid, _ = frames.augment_frame_and_grid(frame, labels, is_grid,
                                                                     np.random.default_rng(seed), rotate)
         same, same_labels = frames.augment_frame(frame, labels, is_grid, np.random.default_rng(seed), rotate)
         assert np.array_equal(out, same) and np.array_equal(out_labels, same_labels)
@@ -404,3 +404,28 @@ def test_a_two_channel_run_trains_and_a_height_model_starts_it_unchanged(toy_dat
     with pytest.raises(InputError, match="takes input channels height,slope, this run height; pass "
                                          "--input-channels height,slope"):
         train(out=tmp_path / "narrow", preprocess=TRAIN_PREPROCESS, learning_rate=1e-3, init_from=best, **options)
+
+
+def test_the_slope_of_a_zoomed_frame_is_taken_over_the_ground_its_pixels_span(tmp_path):
+    from binseg.training import dataset as frames
+
+    size, rise = 96, 0.3  # a bowl whose sides rise 0.3 m per metre in every direction
+    rows, cols = np.mgrid[:size, :size] - (size - 1) / 2
+    frame = (rise * np.hypot(rows, cols) * PIXEL / UNIT).astype(np.float32)
+    path = tmp_path / "bowl.npz"
+    np.savez(path, frame=frame, labels=np.zeros((size, size), np.uint8), is_grid=np.ones((size, size), bool),
+             padding_value=np.float32(0.0), pixel_size=np.float64(PIXEL), scale_m=np.float64(UNIT))
+    zoom_only = frames.Augmentation(rotate=False, scale=0.3, flip=False, noise_std=0.0, dropout=0.0, gain=0.0,
+                                    tilt=0.0)
+    data = frames.FrameDataset([path], augmentation=zoom_only, input_channels=SLOPE)
+    ring = (np.hypot(rows, cols) > 8) & (np.hypot(rows, cols) < 28)  # inside the frame at every zoom drawn
+    uncorrected = []
+    for seed in range(6):
+        data.seed = seed
+        channels, _ = data[0]
+        heights, slope = channels[0].numpy(), channels[1].numpy()
+        assert np.median(slope[ring]) == pytest.approx(rise, rel=0.03)
+        uncorrected.append(np.median(slope_channel(heights, np.ones_like(ring), metres_per_unit=UNIT,
+                                                   pixel_size=PIXEL)[ring]))
+    # Over the unzoomed pixel size the same frames read 0.3 / zoom: the draws did zoom.
+    assert max(uncorrected) > 1.1 * rise and min(uncorrected) < 0.9 * rise

@@ -307,23 +307,24 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
     Padding, and whatever a rotation or scaling brings in from beyond the frame, is exactly padding_value
     (the frame's value on padding, as at inference) with padding_label.
     """
-    frame, labels, _ = _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
-                                padding_label=padding_label, with_slope_mask=False)
+    frame, labels, _, _ = _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
+                                   padding_label=padding_label, with_slope_mask=False)
     return frame, labels
 
 
 def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
                            augmentation: Augmentation, *, padding_value: float = 0.0,
-                           padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """augment_frame (the same draws, the same frame and labels), and the slope channel's (s, s) bool mask: the
+                           padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """augment_frame (the same draws, the same frame and labels), the slope channel's (s, s) bool mask: the
     grid pixels moved as the frame was, less those a rotation or scaling interpolated from padding too (the slope
-    would call that blend a wall)."""
+    would call that blend a wall), and the zoom drawn: an augmented pixel spans pixel_size / zoom metres."""
     return _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
                     padding_label=padding_label, with_slope_mask=True)
 
 
 def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, padding_label, with_slope_mask):
-    """augment_frame's work; the slope mask (None unless asked: it costs one more warp) comes third."""
+    """augment_frame's work; the slope mask (None unless asked: it costs one more warp) comes third, the zoom
+    fourth."""
     size = frame.shape[0]
     frame = frame.copy()
     if augmentation.dropout > 0:
@@ -359,7 +360,7 @@ def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, paddin
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[::-1], labels[::-1], is_grid[::-1]
     slope_mask = np.ascontiguousarray(is_grid) if with_slope_mask else None
-    return np.ascontiguousarray(frame), np.ascontiguousarray(labels), slope_mask
+    return np.ascontiguousarray(frame), np.ascontiguousarray(labels), slope_mask, float(scale)
 
 
 def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.random.Generator,
@@ -415,9 +416,11 @@ class FrameDataset:
         if self.padding_label != IGNORE:
             labels = np.where(is_grid, labels, self.padding_label).astype(np.uint8)
         if self.augmentation != NO_AUGMENTATION and with_slope:
-            frame, labels, is_grid = augment_frame_and_grid(frame, labels, is_grid, rng, self.augmentation,
-                                                            padding_value=padding_value,
-                                                            padding_label=self.padding_label)
+            frame, labels, is_grid, zoom = augment_frame_and_grid(frame, labels, is_grid, rng, self.augmentation,
+                                                                  padding_value=padding_value,
+                                                                  padding_label=self.padding_label)
+            # A zoomed frame's pixels span less ground: the slope must be taken over the metres they now span.
+            scales["pixel_size"] /= zoom
         elif self.augmentation != NO_AUGMENTATION:
             frame, labels = augment_frame(frame, labels, is_grid, rng, self.augmentation, padding_value=padding_value,
                                           padding_label=self.padding_label)
