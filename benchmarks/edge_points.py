@@ -4,6 +4,7 @@ every point taking its pixel's label (binseg.projection.edges), on labelled data
     .venv/bin/python benchmarks/edge_points.py data/model/test/* [--model M] [--heights 1,2,3,5]
         [--distances 1,1.5]
 
+Without dataset folders, eight randomized scans are simulated under out/benchmark-data (once) and used.
 Each scan is segmented once as `segment` does (its own bin detection) with the refinement off; then the
 refinement runs on that answer at every pair of scales. Prints one row per pair: the pooled point mean IoU,
 its gain over the plain labels, and the refinement's median time per scan. The shipped scales
@@ -21,11 +22,16 @@ import numpy as np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("data", type=Path, nargs="+", help="dataset folders (binseg simulate / autolabel output)")
+    parser.add_argument("data", type=Path, nargs="*",
+                        help="dataset folders (binseg simulate / autolabel output; default: a small randomized set simulated here)")
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--heights", default="1,2,3,5", help="height scales, mm, comma-separated")
     parser.add_argument("--distances", default="1,1.5", help="distance scales, pixels, comma-separated")
     args = parser.parse_args()
+    if not args.data:
+        from _sample_data import randomized_group
+
+        args.data = sorted(randomized_group().iterdir())
 
     from binseg.evaluation.metrics import confusion_matrix, point_truth, summarize_confusion
     from binseg.projection.edges import EDGE_DISTANCE_SCALE, EDGE_HEIGHT_SCALE, refine_edge_labels

@@ -1,7 +1,9 @@
 """How much a model's labels depend on the grid's phase: each randomized test scan is segmented with its own bin
 detection, the detection's roi shifted by a fraction of a pixel, and the labels of the shifted grids voted.
 
-    .venv/bin/python benchmarks/grid_phase.py DATASET_GROUP [DATASET_GROUP ...] [--model M]
+    .venv/bin/python benchmarks/grid_phase.py [DATASET_GROUP ...] [--model M]
+
+Without a DATASET_GROUP, eight randomized scans are simulated under out/benchmark-data (once) and used.
 
 DATASET_GROUP: a folder of binseg datasets (e.g. data/model/u/test). Prints the pooled point mean IoU per shift,
 of a majority vote over the first 3 and all 5 shifted grids (3 or 5 network passes), and the per-scan spread
@@ -22,9 +24,14 @@ SHIFTS = ((0.0, 0.0), (0.001, 0.0), (0.0, 0.001), (0.001, 0.001), (0.0005, 0.001
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("groups", type=Path, nargs="+", help="folders of datasets of randomized scans")
+    parser.add_argument("groups", type=Path, nargs="*",
+                        help="folders of datasets of randomized scans (default: a small set simulated here)")
     parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
     args = parser.parse_args()
+    if not args.groups:
+        from _sample_data import randomized_group
+
+        args.groups = [randomized_group()]
 
     from binseg.evaluation.metrics import confusion_matrix, iou_per_class
     from binseg.io.layout import read_scan

@@ -1,7 +1,9 @@
 """How much a model loses to bin detection: point mean IoU on randomized simulated scans with the bin it
 detects, and with the true bin (the scan's recorded bin_truth) given instead.
 
-    .venv/bin/python benchmarks/true_bin.py DATASET_GROUP [DATASET_GROUP ...] [--model M]
+    .venv/bin/python benchmarks/true_bin.py [DATASET_GROUP ...] [--model M]
+
+Without a DATASET_GROUP, eight randomized scans are simulated under out/benchmark-data (once) and used.
 
 DATASET_GROUP: a folder of binseg datasets (e.g. data/model/u/test: every DATASET/scans/NNNNNN inside). Each
 scan with a bin in its truth is segmented twice as `segment` would: with its own detection, and with
@@ -37,11 +39,16 @@ def true_region(truth: dict):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("groups", type=Path, nargs="+", help="folders of datasets of randomized scans")
+    parser.add_argument("groups", type=Path, nargs="*",
+                        help="folders of datasets of randomized scans (default: a small set simulated here)")
     parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
     parser.add_argument("--per-scan", action="store_true",
                         help="also a table of every scan: point mean IoU with each bin and the detection's errors")
     args = parser.parse_args()
+    if not args.groups:
+        from _sample_data import randomized_group
+
+        args.groups = [randomized_group()]
     sys.path.insert(0, str(Path(__file__).parent))
     from localization import judge
 
