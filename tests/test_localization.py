@@ -2,6 +2,7 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -521,3 +522,87 @@ def test_enclosed_pockets_join_the_pockets_a_heap_splits_off_and_nothing_else():
     # The same pocket lower than the floor (the support seen between the bin and an arm) stays out.
     above[pocket] = -0.05
     np.testing.assert_array_equal(_enclosed_pockets(interior, wall, below, above, level=0.025, noise=0.001), interior)
+
+
+# --- the rounded-rectangle outline (bin._boxy_outline) -------------------------------------------------------
+
+def _noisy_edges(outline: np.ndarray, *, noise: float, pulled_in: float, seed: int) -> np.ndarray:
+    """Rim edges along a closed outline every 4 mm with noise, a share of them pulled 3 cm towards the centre (parts
+    against the wall)."""
+    from binseg.localization.scenes import _densify
+
+    rng = np.random.default_rng(seed)
+    edges = _densify(outline, 0.004)
+    edges = edges + rng.normal(0.0, noise, edges.shape)
+    pulled = rng.random(len(edges)) < pulled_in
+    towards = edges.mean(axis=0) - edges[pulled]
+    edges[pulled] += 0.03 * towards / np.linalg.norm(towards, axis=1, keepdims=True)
+    return edges
+
+
+def test_rim_edges_on_a_rounded_rectangle_give_it_back_despite_parts_against_the_wall():
+    from binseg.localization.bin import _boxy_outline
+    from binseg.localization.scenes import outline_distance
+
+    for radius, yaw in ((0.03, 12.0), (0.0, -35.0), (0.08, 80.0)):
+        scene = ToteScene(inner_half_xy=(0.25, 0.17), corner_radius=radius, yaw_deg=yaw, centre_xy=(0.05, -0.03))
+        truth = np.asarray(bin_truth(scene)["inner_rim_polygon_xy"])  # the scene's own outline, not the fit's
+        edges = _noisy_edges(truth, noise=0.002, pulled_in=0.1, seed=1)
+        rough = cv2.convexHull(edges.astype(np.float32)).reshape(-1, 2).astype(np.float64)  # a start 2-5 mm out
+        fitted = _boxy_outline(edges, rough, tolerance=0.006, step=0.003)
+        assert fitted is not None
+        assert outline_distance(fitted, truth) < 0.002, (radius, yaw)
+        assert outline_distance(rough, truth) > 0.004  # what the fit started from was further off
+
+
+def test_oval_or_bulging_rims_keep_their_own_outline_or_one_within_a_centimetre():
+    from binseg.localization.bin import _boxy_outline
+    from binseg.localization.scenes import outline_distance
+
+    turn = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    side = np.linspace(-1, 1, 100)
+    bulge = 0.025 * (1 - side ** 2)                                            # a soft tote's sides, 2.5 cm out
+    soft = np.concatenate([np.column_stack([0.25 + bulge, 0.17 * side]), np.column_stack([-0.25 * side, 0.17 + bulge]),
+                           np.column_stack([-0.25 - bulge, -0.17 * side]), np.column_stack([0.25 * side, -0.17 - bulge])])
+    for outline in (np.column_stack([0.3 * np.cos(turn), 0.1 * np.sin(turn)]), soft):  # a long oval tub, a soft tote
+        edges = _noisy_edges(outline, noise=0.001, pulled_in=0.0, seed=2)
+        assert _boxy_outline(edges, outline, tolerance=0.006, step=0.003) is None
+    # A rounder oval passes the share of edges within the tolerance: its rectangle stays within a centimetre.
+    oval = np.column_stack([0.2 * np.cos(turn), 0.15 * np.sin(turn)])
+    fitted = _boxy_outline(_noisy_edges(oval, noise=0.001, pulled_in=0.0, seed=2), oval, tolerance=0.006, step=0.003)
+    assert fitted is None or outline_distance(fitted, oval) < 0.01
+    circle = np.column_stack([0.2 * np.cos(turn), 0.2 * np.sin(turn)])        # a round bucket: radius = half side
+    fitted = _boxy_outline(_noisy_edges(circle, noise=0.001, pulled_in=0.0, seed=2), circle, tolerance=0.006,
+                           step=0.003)
+    assert fitted is not None and outline_distance(fitted, circle) < 0.002
+
+
+def test_the_rounded_rectangle_distance_derivatives_match_central_differences():
+    from binseg.localization.bin import _rounded_rectangle_distance
+
+    params = np.array([0.1, -0.2, 0.3, 0.2, 0.4, 0.05])
+    xy = np.random.default_rng(0).uniform(-0.6, 0.6, (500, 2))
+    distance, jacobian = _rounded_rectangle_distance(params, xy, jacobian=True)
+    assert np.array_equal(distance, _rounded_rectangle_distance(params, xy))
+    h = 1e-7
+    numeric = np.column_stack([(_rounded_rectangle_distance(params + h * e, xy)
+                                - _rounded_rectangle_distance(params - h * e, xy)) / (2 * h) for e in np.eye(6)])
+    assert np.abs(jacobian - numeric).max() < 1e-6
+    # A point on a side, one on a corner's arc, one inside: distances by hand (angle 0, centre 0).
+    flat = np.array([0.0, 0.0, 0.3, 0.2, 0.0, 0.05])
+    on = np.array([[0.3, 0.0], [0.25 + 0.05 / np.sqrt(2), 0.15 + 0.05 / np.sqrt(2)], [0.0, 0.1], [0.4, 0.3]])
+    expected = [0.0, 0.0, -0.1, np.hypot(0.15, 0.15) - 0.05]
+    assert np.allclose(_rounded_rectangle_distance(flat, on), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("scene", [
+    TOTE,
+    ToteScene(draft_deg=0.0, corner_radius=0.0, num_parts=0, spacing=0.003, seed=1),
+    ToteScene(draft_deg=18.0, depth=0.3, neighbour=(0.12, 0.15, 0.3), spacing=0.003, seed=2),
+], ids=["tote", "square-box", "sloped-with-neighbour"])
+def test_box_outlines_are_placed_within_3_mm(scene):
+    # The running medians alone left these 3.8-5.8 mm off (square corners rounded off, a side's noise followed).
+    from binseg.localization.scenes import outline_distance
+
+    detection = detect_bin(make_tote_scene(scene))
+    assert outline_distance(detection.inner_polygon_xy, np.asarray(bin_truth(scene)["inner_rim_polygon_xy"])) < 0.003

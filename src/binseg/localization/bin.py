@@ -42,8 +42,9 @@ MAX_PLANES = 10
 #: Bumped whenever detect_bin gives another result for the same points: training's frame cache keys on it
 #: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut; 3: the
 #: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets); 4: the support under a wall is
-#: looked for below the basin's contents (not the rim top beside it).
-DETECTION_VERSION = 4
+#: looked for below the basin's contents (not the rim top beside it); 5: a rounded rectangle fitted to the rim edges
+#: replaces the outline where it explains them (_boxy_outline).
+DETECTION_VERSION = 5
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -1064,6 +1065,10 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     rim_points = np.column_stack([fx[rim_cells % grid.shape[1]], fy[rim_cells // grid.shape[1]],
                                   surface.ravel()[rim_cells]])
     coverage = float(seen[walled].mean())
+    if coverage >= BOX_MIN_COVERAGE and seen.sum() >= 20:
+        edges = curve[seen] + normals[seen] * offsets[seen][:, None]
+        boxy = _boxy_outline(edges, polygon, tolerance=max(0.006, margin), step=step)
+        polygon = polygon if boxy is None else boxy
     if touches_edge and coverage < MIN_RIM_COVERAGE:
         # The walls leave the view before a rim comes (a bin filling the view): the rim edges found are the
         # tops of the walls where the view ends, no outline. The interior at the wall level is.
@@ -1376,6 +1381,123 @@ def _polygon_from_offsets(curve: np.ndarray, normals: np.ndarray, offsets: np.nd
     simple = cv2.approxPolyDP(outline.astype(np.float32), step / 2, True).reshape(-1, 2).astype(np.float64)
     outline = simple if len(simple) >= 3 else outline
     return outline if polygon_area(outline) > 0 else outline[::-1]
+
+
+
+#: A rounded rectangle replaces the outline when this share of the rim edges lies within the tolerance of it.
+BOX_INLIER_SHARE = 0.85
+#: ... and the edges were seen on this share of the rays (a bin whose rim is mostly hidden or out of view keeps
+#: the outline of what is seen).
+BOX_MIN_COVERAGE = 0.75
+
+
+def _rounded_rectangle_distance(params: np.ndarray, xy: np.ndarray, *, jacobian: bool = False):
+    """Signed distance (m, > 0 outside) of (N, 2) points from the rounded rectangle
+    params = (centre x, centre y, half length, half width, angle rad, corner radius); with jacobian, also its
+    (N, 6) derivatives by the params."""
+    cx, cy, hx, hy, angle, radius = params
+    cos, sin = np.cos(angle), np.sin(angle)
+    dx, dy = xy[:, 0] - cx, xy[:, 1] - cy
+    u = np.column_stack([dx * cos + dy * sin, -dx * sin + dy * cos])
+    q = np.abs(u) - np.array([hx - radius, hy - radius])
+    corner = (q > 0).all(axis=1)
+    out = np.maximum(q, 0.0)
+    length = np.hypot(out[:, 0], out[:, 1])
+    distance = length + np.minimum(q.max(axis=1), 0.0) - radius
+    if not jacobian:
+        return distance
+    # d distance / d q: the unit vector to the arc's centre off the corners, the axis of the larger q elsewhere.
+    along = np.zeros_like(q)
+    along[corner] = q[corner] / np.maximum(length[corner], 1e-12)[:, None]
+    larger = np.argmax(q, axis=1)
+    along[~corner, larger[~corner]] = 1.0
+    g = along * np.sign(u)                                   # d distance / d u
+    d_centre = -np.column_stack([g[:, 0] * cos - g[:, 1] * sin, g[:, 0] * sin + g[:, 1] * cos])
+    d_angle = g[:, 0] * u[:, 1] - g[:, 1] * u[:, 0]
+    return distance, np.column_stack([d_centre, -along[:, 0], -along[:, 1], d_angle, along.sum(axis=1) - 1.0])
+
+
+def _rounded_rectangle_polygon(params: np.ndarray, step: float) -> np.ndarray:
+    """(V, 2) CCW outline of the rounded rectangle params, a vertex at least every step along its arcs."""
+    cx, cy, hx, hy, angle, radius = params
+    radius = float(np.clip(radius, 0.0, min(hx, hy)))
+    per_arc = max(2, int(np.ceil(0.5 * np.pi * radius / max(step, 1e-4))) + 1)
+    corners = []
+    for index, (sx, sy) in enumerate(((1, 1), (-1, 1), (-1, -1), (1, -1))):
+        start = 0.5 * np.pi * index
+        turn = np.linspace(start, start + 0.5 * np.pi, per_arc)
+        corners.append(np.column_stack([sx * (hx - radius) + radius * np.cos(turn),
+                                        sy * (hy - radius) + radius * np.sin(turn)]))
+    local = np.concatenate(corners)
+    cos, sin = np.cos(angle), np.sin(angle)
+    return np.column_stack([cx + local[:, 0] * cos - local[:, 1] * sin, cy + local[:, 0] * sin + local[:, 1] * cos])
+
+
+def _boxy_outline(edges_xy: np.ndarray, polygon: np.ndarray, *, tolerance: float, step: float) -> np.ndarray | None:
+    """The rounded rectangle that the rim edges (N, 2) follow, or None when they do not (a soft tote's bulge, a
+    round or odd bin): most bins are rounded rectangles, and a fit of six numbers to all the edges places each
+    side and corner from hundreds of rays, where the running medians of _polygon_from_offsets follow each
+    stretch's noise and round square corners off. The fit starts from the outline's minimum-area rectangle,
+    its corner radius from the area that rectangle has in excess, and is robust (parts against a wall, a
+    broken rim piece pull single edges in)."""
+    if len(edges_xy) < 20 or len(polygon) < 3:
+        return None
+    (cx, cy), (length, width), angle_deg = cv2.minAreaRect(polygon.astype(np.float32))
+    excess = max(length * width - polygon_area(polygon), 0.0)
+    radius = min(np.sqrt(excess / (4 - np.pi)), 0.5 * min(length, width))
+    params = _fit_rounded_rectangle(np.array([cx, cy, length / 2, width / 2, np.radians(angle_deg), radius]),
+                                    edges_xy, scale=tolerance / 2)
+    if not np.isfinite(params).all():
+        return None
+    # The share alone decides: on exact rounded rectangles (benchmarks/localization.py's procedural scenes) the edges
+    # lie outside the fit by 0.5-1.5 tolerances over stretches of 8 cm, as much as an oval tub's would, so no
+    # test of the residuals' runs tells the two apart. An oval it accepts lies within about 1 cm of its fit.
+    residual = _rounded_rectangle_distance(params, edges_xy)
+    if np.mean(np.abs(residual) <= tolerance) < BOX_INLIER_SHARE:
+        return None
+    return _rounded_rectangle_polygon(params, step)
+
+
+def _fit_rounded_rectangle(params: np.ndarray, xy: np.ndarray, *, scale: float, iterations: int = 20,
+                           converged: float = 1e-4) -> np.ndarray:
+    """Robust (soft-L1, scale metres) least-squares rounded rectangle through (N, 2) points from params:
+    Levenberg-Marquardt on iteratively reweighted residuals. Hand-written because six parameters need no general
+    solver: scipy's least_squares with the same loss took 17 ms median (140 ms at worst) per bin here. Stops when
+    no parameter moves by more than `converged` (metres; radians for the angle: 0.1 mm a metre off the centre)."""
+    def clamp(p):
+        p = p.copy()
+        p[2:4] = np.maximum(p[2:4], 0.01)
+        p[5] = np.clip(p[5], 0.0, p[2:4].min())
+        return p
+
+    def cost(r):
+        return float(np.sum(2.0 * (np.sqrt(1.0 + (r / scale) ** 2) - 1.0)))
+
+    params = clamp(np.asarray(params, dtype=np.float64))
+    residual = _rounded_rectangle_distance(params, xy)
+    current, damping = cost(residual), 1e-3
+    for _ in range(iterations):
+        weight = 1.0 / np.sqrt(1.0 + (residual / scale) ** 2)
+        _, jacobian = _rounded_rectangle_distance(params, xy, jacobian=True)
+        normal = jacobian.T @ (jacobian * weight[:, None])
+        gradient = jacobian.T @ (weight * residual)
+        while True:
+            try:
+                delta = -np.linalg.solve(normal + damping * np.diag(np.diag(normal) + 1e-12), gradient)
+            except np.linalg.LinAlgError:
+                return params
+            candidate = clamp(params + delta)
+            candidate_residual = _rounded_rectangle_distance(candidate, xy)
+            if cost(candidate_residual) <= current:
+                params, residual, current = candidate, candidate_residual, cost(candidate_residual)
+                damping = max(damping / 3.0, 1e-9)
+                break
+            damping *= 4.0
+            if damping > 1e6:
+                return params
+        if np.abs(delta).max() < converged:
+            break
+    return params
 
 
 # --- detection ------------------------------------------------------------------------------------------
