@@ -1464,11 +1464,10 @@ def _fit_rounded_rectangle(params: np.ndarray, xy: np.ndarray, *, scale: float, 
     Levenberg-Marquardt on iteratively reweighted residuals. Hand-written because six parameters need no general
     solver: scipy's least_squares with the same loss took 17 ms median (140 ms at worst) per bin here. Stops when
     no parameter moves by more than `converged` (metres; radians for the angle: 0.1 mm a metre off the centre)."""
-    def clamp(p):
-        p = p.copy()
-        p[2:4] = np.maximum(p[2:4], 0.01)
-        p[5] = np.clip(p[5], 0.0, p[2:4].min())
-        return p
+    def clamp(p):  # on Python floats: numpy's scalar clip costs more than the rest of an iteration's bookkeeping
+        cx, cy, hx, hy, angle, radius = (float(v) for v in p)
+        hx, hy = max(hx, 0.01), max(hy, 0.01)
+        return np.array([cx, cy, hx, hy, angle, min(max(radius, 0.0), hx, hy)])
 
     def cost(r):
         return float(np.sum(2.0 * (np.sqrt(1.0 + (r / scale) ** 2) - 1.0)))
