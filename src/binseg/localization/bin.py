@@ -1383,7 +1383,6 @@ def _polygon_from_offsets(curve: np.ndarray, normals: np.ndarray, offsets: np.nd
     return outline if polygon_area(outline) > 0 else outline[::-1]
 
 
-
 #: A rounded rectangle replaces the outline when this share of the rim edges lies within the tolerance of it.
 BOX_INLIER_SHARE = 0.85
 #: ... and the edges were seen on this share of the rays (a bin whose rim is mostly hidden or out of view keeps
