@@ -5,6 +5,7 @@ every point taking its pixel's label (binseg.projection.edges), on labelled data
         [--distances 1,1.5]
 
 Without dataset folders, eight randomized scans are simulated under out/benchmark-data (once) and used.
+
 Each scan is segmented once as `segment` does (its own bin detection) with the refinement off; then the
 refinement runs on that answer at every pair of scales. Prints one row per pair: the pooled point mean IoU,
 its gain over the plain labels, and the refinement's median time per scan. The shipped scales
@@ -23,7 +24,8 @@ import numpy as np
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data", type=Path, nargs="*",
-                        help="dataset folders (binseg simulate / autolabel output; default: a small randomized set simulated here)")
+                        help="dataset folders (binseg simulate / autolabel output; default: a small randomized set "
+                             "simulated here)")
     parser.add_argument("--model", type=Path, default=None, help="checkpoint or .onnx (default: shipped)")
     parser.add_argument("--heights", default="1,2,3,5", help="height scales, mm, comma-separated")
     parser.add_argument("--distances", default="1,1.5", help="distance scales, pixels, comma-separated")
