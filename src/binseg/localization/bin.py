@@ -1065,7 +1065,7 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     rim_points = np.column_stack([fx[rim_cells % grid.shape[1]], fy[rim_cells // grid.shape[1]],
                                   surface.ravel()[rim_cells]])
     coverage = float(seen[walled].mean())
-    if coverage >= BOX_MIN_COVERAGE and seen.sum() >= 20:
+    if coverage >= BOX_MIN_COVERAGE:  # _boxy_outline refuses fewer than 20 edges itself
         edges = curve[seen] + normals[seen] * offsets[seen][:, None]
         boxy = _boxy_outline(edges, polygon, tolerance=max(0.006, margin), step=step)
         polygon = polygon if boxy is None else boxy
