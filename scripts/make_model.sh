@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # frame288 | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # frame288 | grow (frame growth, an option) | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -259,6 +259,15 @@ if [[ $STEP == frame288 || $STEP == all ]]; then
     --max-minutes "${MINUTES13:-40}" --num-threads "${THREADS:-2}"
   "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --out "$DATA/stage11_last.pt" --no-progress
   cp "$DATA/stage11_last.pt" src/binseg/models/default.pt
+fi
+
+# Frame growth (session 2026-12-18 #10, docs/MODEL.md "Frame growth"; not the default, it costs a 1.2 m bin about
+# 20 % more time): stage 11's weights and margin (0.5), frames grown up to 416 pixels where a bin would otherwise
+# need pixels coarser than 4 mm. The same as `segment --grow-frame 4 416` with the shipped model.
+if [[ $STEP == grow ]]; then
+  FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
+  "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --grow-frame 4 416 --margins 0.5 \
+    --out "$DATA/stage11_grow.pt" --no-progress
 fi
 
 if [[ $STEP == finetune ]]; then

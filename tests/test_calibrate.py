@@ -172,6 +172,45 @@ def test_calibrate_sets_the_frame_the_model_runs_on(rule_model, tmp_path, capsys
     assert "frame size" in capsys.readouterr().err and not bad.exists()
 
 
+def test_calibrate_records_frame_growth_and_a_kept_margin(rule_model, tmp_path, capsys):
+    # A 0.2 m roi is 101 cells at the rule model's fixed 2 mm: its 64-pixel frame crops 18 + 19 columns (their
+    # boxes lost). With growth up to 128 a 64 x 128 frame holds its 41 x 101 cells and every label comes back; --margins 0.25 keeps
+    # that margin (the only candidate) and records it. (Frames grow for a roi: the located bin, a cell, --roi.)
+    boxes = ((0.004, 0.020, 0.010, 0.030), (0.090, 0.110, 0.040, 0.060), (0.180, 0.196, 0.020, 0.050))
+    cloud = box_scene(size=(0.200, 0.080), boxes=boxes)
+    data = tmp_path / "data"
+    layout.write_dataset_info(data, {"source": "test"})
+    layout.write_scan(data, 0, Scan(name="wide", points=cloud.points, labels=cloud.labels, meta={}))
+    roi = (0.0, 0.2, 0.0, 0.08)
+    cropped = Segmenter.load(rule_model, roi=roi).segment(cloud.points)
+    assert cropped.frame_mask.shape == (64, 64) and not np.array_equal(cropped.labels, cloud.labels)
+    out = tmp_path / "grown.pt"
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
+                 "--grow-frame", "2", "128", "--margins", "0.25", "--no-progress"]) == 0
+    loaded = load_checkpoint(out)
+    assert (loaded.preprocess.max_pixel_size, loaded.preprocess.max_frame_size) == (0.002, 128)
+    assert loaded.meta["decision_margin"] == 0.25 and [row["margin"] for row in loaded.meta["calibration"]["table"]] == [0.25]
+    backends = ("torch", "onnx") if importlib.util.find_spec("onnxruntime") else ("torch",)
+    for backend in backends:
+        result = Segmenter.load(out, backend=backend, roi=roi).segment(cloud.points)
+        assert result.frame_mask.shape == (64, 128), backend
+        assert np.array_equal(result.labels, cloud.labels), backend
+    # The same growth given at run time (segment --grow-frame) to the model without it: the same labels.
+    npy = tmp_path / "wide.npy"
+    np.save(npy, cloud.points)
+    assert main(["segment", str(npy), "--model", str(rule_model), "--roi", "0", "0.2", "0", "0.08",
+                 "--grow-frame", "2", "128", "--out", str(tmp_path / "seg")]) == 0
+    report = json.loads((tmp_path / "seg" / "report.json").read_text())
+    assert report["counts"]["workpiece_points"] == int((cloud.labels == WORKPIECE).sum())
+    bad = tmp_path / "bad.pt"
+    for grow in (["2", "100"], ["two", "128"]):
+        assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(bad), "--all-scans",
+                     "--grow-frame", *grow, "--no-progress"]) == 2
+        assert not bad.exists()
+    errors = capsys.readouterr().err
+    assert "not a multiple of 32" in errors and "--grow-frame takes a pixel size in mm" in errors
+
+
 def test_bad_margins_are_refused(rule_model, capsys):
     for margin in (float("nan"), 50.0, "1"):
         with pytest.raises(InputError, match="decision margin must be a number"):

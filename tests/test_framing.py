@@ -59,7 +59,7 @@ def test_standardize_flat_map_and_bad_input():
         fit_frame((3, 3), 100)
     with pytest.raises(InputError, match="does not match grid shape"):
         fit_frame((3, 3), 32).to_frame(np.zeros((4, 4)))
-    with pytest.raises(InputError, match="does not match frame size"):
+    with pytest.raises(InputError, match="does not match the frame 32x32"):
         fit_frame((3, 3), 32).from_frame(np.zeros((4, 4)))
 
 
@@ -144,3 +144,22 @@ def test_floor_heights_of_a_plane_at_the_grid_cell_centres():
     assert heights[0, 0] == pytest.approx((1 - 0.1 + 0.4) / 2)
     with pytest.raises(InputError, match="vertical"):
         floor_heights(grid, (1.0, 0.0, 0.0, 0.0))
+
+
+def test_frame_grows_in_steps_of_32_up_to_its_limit():
+    # A map too large for 288 gets the smallest frame of multiples of 32 that holds it: 301 x 251 cells take a
+    # 320 x 256 frame; 430 rows would need 448, more than 416: cropped at 416. A map that fits keeps the square.
+    grown = fit_frame((301, 251), 288, max_frame_size=416)
+    assert grown.frame_shape == (320, 256) and grown.offset == ((320 - 301) // 2, (256 - 251) // 2)
+    assert fit_frame((288, 200), 288, max_frame_size=416).frame_shape == (288, 288)
+    assert fit_frame((301, 251), 288).frame_shape == (288, 288)  # no growth without a limit: cropped, as before
+    capped = fit_frame((430, 100), 288, max_frame_size=416)
+    assert capped.frame_shape == (416, 128) and capped.offset == ((416 - 430) // 2, 14)
+    assert capped.cells_in_frame().sum() == 416 * 100
+    grid_map = np.arange(301 * 251, dtype=np.float32).reshape(301, 251)
+    frame = grown.to_frame(grid_map, fill_value=-1)
+    assert frame.shape == (320, 256) and frame[9, 2] == 0 and frame[9 + 300, 2 + 250] == grid_map[-1, -1]
+    assert (frame == -1).sum() == 320 * 256 - 301 * 251
+    assert np.array_equal(grown.from_frame(frame), grid_map)
+    with pytest.raises(InputError, match="does not match the frame 320x256"):
+        grown.from_frame(np.zeros((288, 288)))

@@ -269,6 +269,9 @@ def test_onnx_export_matches_pytorch(tmp_path):
     frames = np.random.default_rng(2).normal(size=(3, 1, 64, 64)).astype(np.float32)
     assert np.abs(runner.predict_logits(frames) - predict_logits(loaded.model, frames)).max() < 1e-4
     assert runner.preprocess == loaded.preprocess and runner.info["arch"] == "unet"
+    # The frame axes are dynamic: a grown (non-square, too) frame runs and matches PyTorch.
+    grown = np.random.default_rng(3).normal(size=(1, 1, 96, 128)).astype(np.float32)
+    assert np.abs(runner.predict_logits(grown) - predict_logits(loaded.model, grown)).max() < 1e-4
     pcnn = create_model("pcnn", **TINY["pcnn"])
     pcnn_path = save_checkpoint(tmp_path / "p.pt", pcnn, arch="pcnn", hyper=TINY["pcnn"],
                                 preprocess=PreprocessConfig(frame_size=64))

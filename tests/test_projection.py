@@ -67,6 +67,26 @@ def test_auto_rule_picks_smallest_listed_size_that_fits():
         choose_pixel_size((50.0, 1.0), pixel_size=0.001, frame_size=256, rule="auto")
 
 
+def test_frame_growth_keeps_the_pixel_within_its_limit():
+    # 1.2 m needs 301 cells at 4 mm (> 288), so frame 288 takes 5 mm (241 cells); growth keeps 4 mm (a 320 frame).
+    grow = dict(pixel_size=0.002, frame_size=288, rule="auto", max_pixel_size=0.004, max_frame_size=416)
+    assert choose_pixel_size((1.2, 1.0), pixel_size=0.002, frame_size=288, rule="auto") == 0.005
+    assert choose_pixel_size((1.2, 1.0), **grow) == 0.004
+    # Within the limit at 288 already: growth changes nothing (0.7 m: 351 cells at 2 mm, 281 at 2.5 mm).
+    assert choose_pixel_size((0.7, 0.5), **grow) == choose_pixel_size((0.7, 0.5), pixel_size=0.002, frame_size=288,
+                                                                      rule="auto") == 0.0025
+    # 1.8 m needs 451 cells at 4 mm (> 416): the smallest size that fits 416 is 5 mm (361 cells), not 8 mm.
+    assert choose_pixel_size((1.8, 0.4), **grow) == 0.005
+    assert choose_pixel_size((1.8, 0.4), pixel_size=0.002, frame_size=288, rule="auto") == 0.008
+    # 3 mm limit: 1.2 m needs 401 cells at 3 mm.
+    assert choose_pixel_size((1.2, 1.0), **{**grow, "max_pixel_size": 0.003}) == 0.003
+    # A cloud too wide even for max_frame_size at 10 mm is refused as before.
+    with pytest.raises(InputError, match="does not fit a 416-pixel frame"):
+        choose_pixel_size((5.0, 1.0), **grow)
+    grid = fit_grid(np.zeros((1, 3)), roi=(0.0, 1.2, 0.0, 1.0), **grow)
+    assert grid.pixel_size == 0.004 and grid.shape == (251, 301)
+
+
 def test_bad_rule_and_pixel_size():
     with pytest.raises(InputError, match="pixel size rule must be one of"):
         choose_pixel_size((1, 1), rule="magic")

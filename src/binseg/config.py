@@ -34,6 +34,11 @@ class PreprocessConfig:
     input_channels : the network's input channels, one of framing.INPUT_CHANNELS: ("height",) (the encoded
         heights) or ("height", "slope") (and their local slope, framing.slope_channel); the model takes
         len(input_channels) channels. A record without it (every model before issue 10) is ("height",).
+    max_pixel_size, max_frame_size : frame growth (rule "auto"; both None: the frame is always frame_size). A
+        map that fits frame_size only at a pixel coarser than max_pixel_size is projected at the coarsest listed
+        size within it instead, and the frame grows (in steps of 32) to hold it, up to max_frame_size; beyond
+        that, the rule's pixel at max_frame_size. A fully convolutional network runs on any frame, while a part
+        seen at coarse pixels is lost (docs/MODEL.md, "Frame growth"). Absent from records written before.
     """
 
     pixel_size: float = DEFAULT_PIXEL_SIZE
@@ -45,6 +50,8 @@ class PreprocessConfig:
     spike_height: float | None = 0.05
     standardize_over: str = "grid"
     input_channels: tuple[str, ...] = ("height",)
+    max_pixel_size: float | None = None
+    max_frame_size: int | None = None
 
     def __post_init__(self) -> None:
         from binseg.framing import HEIGHT_INPUTS, check_input_channels
@@ -65,6 +72,17 @@ class PreprocessConfig:
         if self.roi is not None:
             object.__setattr__(self, "roi", tuple(float(v) for v in self.roi))
         object.__setattr__(self, "input_channels", check_input_channels(self.input_channels))
+        if (self.max_pixel_size is None) != (self.max_frame_size is None):
+            raise InputError("frame growth needs both max_pixel_size and max_frame_size (or neither), got "
+                             f"{self.max_pixel_size} and {self.max_frame_size}")
+        if self.max_frame_size is not None:
+            if isinstance(self.max_pixel_size, bool) or not (isinstance(self.max_pixel_size, (int, float))
+                                                             and self.max_pixel_size > 0):
+                raise InputError(f"max pixel size must be a positive number of metres, got {self.max_pixel_size!r}")
+            if check_frame_size(self.max_frame_size) < self.frame_size:
+                raise InputError(f"max frame size must be at least the frame size {self.frame_size}, got "
+                                 f"{self.max_frame_size}")
+            object.__setattr__(self, "max_pixel_size", float(self.max_pixel_size))
 
     def to_json(self) -> dict:
         record = asdict(self)
@@ -74,6 +92,9 @@ class PreprocessConfig:
             del record["input_channels"]
         else:
             record["input_channels"] = list(record["input_channels"])
+        for name in ("max_pixel_size", "max_frame_size"):
+            if record[name] is None:
+                del record[name]
         return record
 
     @classmethod

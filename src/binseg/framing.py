@@ -10,16 +10,24 @@ from binseg._checks import InputError, check_frame_size
 from binseg.types import Framing
 
 
-def fit_frame(grid_shape: tuple[int, int], frame_size: int) -> Framing:
-    """Centre a (rows, cols) map in a frame_size x frame_size frame.
+def fit_frame(grid_shape: tuple[int, int], frame_size: int, max_frame_size: int | None = None) -> Framing:
+    """Centre a (rows, cols) map in a frame_size x frame_size frame. With max_frame_size, a map larger than
+    frame_size gets the smallest frame that holds it instead: each side the next multiple of 32 of the map's,
+    at most max_frame_size (a rectangle, so a 1.2 x 1.0 m bin at 4 mm costs what a 288 square does).
 
     >>> fit_frame((3, 7), 32).offset, fit_frame((40, 32), 32).offset
     ((14, 12), (-4, 0))
+    >>> fit_frame((301, 251), 288, max_frame_size=416).frame_shape
+    (320, 256)
     """
     frame_size = check_frame_size(frame_size)
-    rows, cols = grid_shape
-    return Framing(grid_shape=(int(rows), int(cols)), frame_size=frame_size,
-                   offset=((frame_size - rows) // 2, (frame_size - cols) // 2))
+    rows, cols = (int(v) for v in grid_shape)
+    shape = (frame_size, frame_size)
+    if max_frame_size is not None and max(rows, cols) > frame_size:
+        limit = check_frame_size(max_frame_size)
+        shape = tuple(min(limit, -(-side // 32) * 32) for side in (rows, cols))
+    return Framing(grid_shape=(rows, cols), frame_size=frame_size, offset=((shape[0] - rows) // 2, (shape[1] - cols) // 2),
+                   frame_shape=shape)
 
 
 def _heights_to_encode(frame: np.ndarray, is_grid: np.ndarray, *, include_padding: bool = False) -> np.ndarray:

@@ -97,8 +97,13 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig(),
         raise InputError(f"cloud must have at least one finite point, got {cloud.num_points} NaN/inf points")
     timings = {}
     start = time.perf_counter()
+    # Frames grow for a region of interest only (the located bin, a cell, --roi): a whole view framed at coarse
+    # pixels (no bin found) scored lower grown than at the base frame (docs/MODEL.md, "Frame growth").
+    max_pixel_size, max_frame_size = (config.max_pixel_size, config.max_frame_size) if config.roi is not None \
+        else (None, None)
     grid = fit_grid(cloud.points, pixel_size=config.pixel_size, frame_size=config.frame_size,
-                    rule=config.pixel_size_rule, roi=config.roi, finite=cloud.is_valid)
+                    rule=config.pixel_size_rule, roi=config.roi, finite=cloud.is_valid,
+                    max_pixel_size=max_pixel_size, max_frame_size=max_frame_size)
     depth_map = cloud_to_depth(cloud.points, grid)
     timings["project"] = (time.perf_counter() - start) * 1e3
 
@@ -109,7 +114,7 @@ def preprocess(cloud: PointCloud, config: PreprocessConfig = PreprocessConfig(),
     timings["fill"] = (time.perf_counter() - start) * 1e3
 
     start = time.perf_counter()
-    framing = fit_frame(grid.shape, config.frame_size)
+    framing = fit_frame(grid.shape, config.frame_size, max_frame_size)
     is_grid = framing.grid_in_frame()
     is_padding_standardized = config.standardize_over == "frame"
     floor = None
@@ -163,9 +168,9 @@ def frame_mask_to_cells(frame_mask: np.ndarray, prepared: Preprocessed) -> np.nd
     """(s, s) bool/uint8 frame mask -> (rows, cols) bool mask on the projection grid; cells cropped out
     of the frame are background."""
     frame_mask = np.asarray(frame_mask)
-    size = prepared.framing.frame_size
-    if frame_mask.shape != (size, size):
-        raise InputError(f"mask shape {frame_mask.shape} does not match the frame {size}x{size}")
+    rows, cols = prepared.framing.frame_shape
+    if frame_mask.shape != (rows, cols):
+        raise InputError(f"mask shape {frame_mask.shape} does not match the frame {rows}x{cols}")
     return prepared.framing.from_frame(frame_mask.astype(bool), fill_value=False)
 
 
@@ -240,9 +245,9 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     prepared = preprocess(cloud, config, floor_plane=floor_plane)
     start = time.perf_counter()
     logits = np.asarray(predict_logits(prepared.network_channels[None]))
-    size = config.frame_size
-    if logits.shape != (1, 2, size, size):
-        raise InputError(f"the model must return logits of shape (1, 2, {size}, {size}), got {logits.shape}")
+    rows, cols = prepared.framing.frame_shape
+    if logits.shape != (1, 2, rows, cols):
+        raise InputError(f"the model must return logits of shape (1, 2, {rows}, {cols}), got {logits.shape}")
     frame_mask = logits_to_frame_mask(logits[0], decision_margin)
     middle = time.perf_counter()
     frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,

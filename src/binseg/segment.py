@@ -117,7 +117,8 @@ class Segmenter:
              num_threads: int | None = None, pixel_size_rule: str | None = None,
              roi: tuple[float, float, float, float] | None = None, cell=None,
              localize: bool | None = None, decision_margin: float | None = None,
-             track_bin: bool = True, refine_edges: bool = True) -> "Segmenter":
+             track_bin: bool = True, refine_edges: bool = True,
+             grow_frame: tuple[float, int] | None = None) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory), or "auto" (the
@@ -142,6 +143,11 @@ class Segmenter:
             module docstring); False detects the bin in every scan.
         refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells
             nearest them in height and place (binseg.projection.edges); False: every point its cell's label.
+        grow_frame : (max pixel size in metres, max frame side) for the model's rule "auto": a bin that fits the
+            frame only at coarser pixels is framed at the max pixel size in a larger frame, up to that side
+            (PreprocessConfig.max_pixel_size / max_frame_size; docs/MODEL.md, "Frame growth"); e.g.
+            (0.004, 416) for bins over 1.15 m with the shipped model, at about 20 % more time there.
+            None: the model's own setting.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -169,8 +175,8 @@ class Segmenter:
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
                                    pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
                                    decision_margin=decision_margin, track_bin=track_bin,
-                                   refine_edges=refine_edges)
-        return cls(predict, _override(config, pixel_size_rule, roi), info=info, backend=backend, cell=cell,
+                                   refine_edges=refine_edges, grow_frame=grow_frame)
+        return cls(predict, _override(config, pixel_size_rule, roi, grow_frame), info=info, backend=backend, cell=cell,
                    localize=localize, decision_margin=decision_margin, track_bin=track_bin,
                    refine_edges=refine_edges)
 
@@ -179,7 +185,8 @@ class Segmenter:
                     pixel_size_rule: str | None = None,
                     roi: tuple[float, float, float, float] | None = None, cell=None,
                     localize: bool | None = None, decision_margin: float | None = None,
-                    track_bin: bool = True, refine_edges: bool = True) -> "Segmenter":
+                    track_bin: bool = True, refine_edges: bool = True,
+                    grow_frame: tuple[float, int] | None = None) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -205,7 +212,7 @@ class Segmenter:
             def predict(batch):
                 with _torch_threads(num_threads):
                     return predict_logits(network, batch)
-        return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi), info=info, backend=backend,
+        return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi, grow_frame), info=info, backend=backend,
                    cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin,
                    refine_edges=refine_edges)
 
@@ -280,7 +287,9 @@ class Segmenter:
             except FrameFitError:
                 pass
         largest = max(PIXEL_SIZE_CHOICES)
-        result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed"),
+        # The frame does not grow here: the centre of a binless view is a fallback, not worth a larger network run.
+        result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed",
+                                                                    max_pixel_size=None, max_frame_size=None),
                                decision_margin=self.decision_margin, refine_edges=self.refine_edges)
         return replace(result, view=f"the centre {config.frame_size * largest:g} m of the view (it does not fit the "
                                     "frame and no bin was found)")
@@ -312,9 +321,29 @@ def _model_frame_message(error: Exception, config: PreprocessConfig) -> str:
     """The grid's refusal, with what a user of a trained model can change (its own hint names --frame-size and
     --pixel-size, which belong to the model here: only its first clause, what does not fit, is kept)."""
     what = str(error).split("; ")[0]
-    return (f"{what}. The model's frame is {config.frame_size} pixels at {config.pixel_size * 1000:g} mm (rule "
+    grows = f", growing to {config.max_frame_size}" if config.max_frame_size else ""
+    return (f"{what}. The model's frame is {config.frame_size} pixels{grows} at {config.pixel_size * 1000:g} mm (rule "
             f"{config.pixel_size_rule}); crop the scan to the bin (--roi or --cell), or use a model trained with a "
             "larger frame")
+
+
+def add_grow_frame_argument(parser) -> None:
+    parser.add_argument("--grow-frame", nargs=2, default=None, metavar=("MAX_MM", "MAX_SIDE"),
+                        help="frame growth: a bin that fits the model's frame only at pixels coarser than MAX_MM is "
+                             "framed at MAX_MM in a larger frame, up to MAX_SIDE pixels (a multiple of 32), e.g. "
+                             "--grow-frame 4 416 for bins over 1.15 m with the shipped model (about 20 %% more time "
+                             "there; docs/MODEL.md, \"Frame growth\")")
+
+
+def grow_frame_from_args(args):
+    """(metres, pixels) of --grow-frame MAX_MM MAX_SIDE, or None."""
+    if getattr(args, "grow_frame", None) is None:
+        return None
+    millimetres, side = args.grow_frame
+    try:
+        return float(millimetres) / 1000, int(side)
+    except ValueError:
+        raise InputError(f"--grow-frame takes a pixel size in mm and a frame side, got {' '.join(args.grow_frame)}") from None
 
 
 def add_localize_arguments(parser) -> None:
@@ -372,8 +401,12 @@ def _check_options(backend: str, num_threads: int | None) -> None:
         raise InputError(f"number of threads must be a positive integer, got {num_threads!r}")
 
 
-def _override(config: PreprocessConfig, pixel_size_rule: str | None, roi) -> PreprocessConfig:
+def _override(config: PreprocessConfig, pixel_size_rule: str | None, roi, grow_frame=None) -> PreprocessConfig:
     changes = {}
+    if grow_frame is not None:
+        if len(grow_frame) != 2:
+            raise InputError(f"grow_frame must be (max pixel size in metres, max frame side), got {grow_frame!r}")
+        changes["max_pixel_size"], changes["max_frame_size"] = grow_frame
     if pixel_size_rule is not None:
         changes["pixel_size_rule"] = pixel_size_rule
     if roi is not None:
@@ -449,7 +482,8 @@ def _run_segment(args) -> int:
                                pixel_size_rule="auto" if args.pixel_size_auto else None,
                                roi=tuple(args.roi) if args.roi is not None else None,
                                cell=args.cell, localize=args.localize, decision_margin=args.decision_margin,
-                               track_bin=args.track_bin, refine_edges=args.refine_edges)
+                               track_bin=args.track_bin, refine_edges=args.refine_edges,
+                               grow_frame=grow_frame_from_args(args))
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
@@ -591,6 +625,7 @@ def register(subparsers) -> None:
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
                         help="inference engine: onnx = onnxruntime on the CPU, auto (default) = onnx where it is "
                              "installed and runs the model, else torch")
+    add_grow_frame_argument(parser)
     parser.add_argument("--pixel-size-auto", action="store_true",
                         help="let a bin larger than the model's frame use a coarser listed pixel size")
     add_roi_argument(parser)

@@ -192,40 +192,46 @@ class DepthMap:
 
 @dataclass(frozen=True)
 class Framing:
-    """Placement of a grid-shaped map in the square network frame by zero-padding or cropping.
+    """Placement of a grid-shaped map in the network frame by zero-padding or cropping.
 
     grid_shape : (rows, cols) of the map.
     frame_size : side s_r of the square frame, pixels.
     offset : (row, col) of grid cell (0, 0) inside the frame; negative where the map was cropped.
+    frame_shape : (rows, cols) of the frame: (frame_size, frame_size) unless the frame grew to hold a larger map
+        (framing.fit_frame with max_frame_size), then the smallest multiples of 32 that hold it.
     """
 
     grid_shape: tuple[int, int]
     frame_size: int
     offset: tuple[int, int]
+    frame_shape: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        shape = (self.frame_size, self.frame_size) if self.frame_shape is None else self.frame_shape
+        object.__setattr__(self, "frame_shape", (int(shape[0]), int(shape[1])))
 
     def _overlap(self) -> tuple[slice, slice, slice, slice]:
-        (rows, cols), size, (row0, col0) = self.grid_shape, self.frame_size, self.offset
-        frame_rows = slice(max(row0, 0), min(row0 + rows, size))
-        frame_cols = slice(max(col0, 0), min(col0 + cols, size))
+        (rows, cols), (size_rows, size_cols), (row0, col0) = self.grid_shape, self.frame_shape, self.offset
+        frame_rows = slice(max(row0, 0), min(row0 + rows, size_rows))
+        frame_cols = slice(max(col0, 0), min(col0 + cols, size_cols))
         grid_rows = slice(frame_rows.start - row0, frame_rows.stop - row0)
         grid_cols = slice(frame_cols.start - col0, frame_cols.stop - col0)
         return frame_rows, frame_cols, grid_rows, grid_cols
 
     def to_frame(self, grid_array: np.ndarray, fill_value=0) -> np.ndarray:
-        """(rows, cols, ...) array -> (s_r, s_r, ...) array; padding gets fill_value, no interpolation."""
+        """(rows, cols, ...) array -> frame_shape + (...) array; padding gets fill_value, no interpolation."""
         if grid_array.shape[:2] != self.grid_shape:
             raise InputError(f"array shape {grid_array.shape[:2]} does not match grid shape {self.grid_shape}")
         frame_rows, frame_cols, grid_rows, grid_cols = self._overlap()
-        out = np.full((self.frame_size, self.frame_size) + grid_array.shape[2:], fill_value,
-                      dtype=grid_array.dtype)
+        out = np.full(self.frame_shape + grid_array.shape[2:], fill_value, dtype=grid_array.dtype)
         out[frame_rows, frame_cols] = grid_array[grid_rows, grid_cols]
         return out
 
     def from_frame(self, frame_array: np.ndarray, fill_value=0) -> np.ndarray:
-        """(s_r, s_r, ...) array -> (rows, cols, ...) array; cropped-away cells get fill_value."""
-        if frame_array.shape[:2] != (self.frame_size, self.frame_size):
+        """frame_shape + (...) array -> (rows, cols, ...) array; cropped-away cells get fill_value."""
+        if frame_array.shape[:2] != self.frame_shape:
             raise InputError(
-                f"frame shape {frame_array.shape[:2]} does not match frame size {self.frame_size}"
+                f"frame shape {frame_array.shape[:2]} does not match the frame {self.frame_shape[0]}x{self.frame_shape[1]}"
             )
         frame_rows, frame_cols, grid_rows, grid_cols = self._overlap()
         out = np.full(self.grid_shape + frame_array.shape[2:], fill_value, dtype=frame_array.dtype)
@@ -233,7 +239,7 @@ class Framing:
         return out
 
     def grid_in_frame(self) -> np.ndarray:
-        """(s_r, s_r) bool: frame pixels that hold a grid cell (False = padding)."""
+        """frame_shape bool: frame pixels that hold a grid cell (False = padding)."""
         return self.to_frame(np.ones(self.grid_shape, dtype=bool), fill_value=False)
 
     def cells_in_frame(self) -> np.ndarray:
@@ -244,4 +250,5 @@ class Framing:
         return out
 
     def to_json(self) -> dict:
-        return {"grid_shape": list(self.grid_shape), "frame_size": self.frame_size, "offset": list(self.offset)}
+        return {"grid_shape": list(self.grid_shape), "frame_size": self.frame_size, "offset": list(self.offset),
+                "frame_shape": list(self.frame_shape)}

@@ -53,8 +53,7 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     prepared = result.prepared
     logits = result.frame_logits
     difference = (logits[WORKPIECE] - logits[1 - WORKPIECE]).astype(np.float32)
-    size = prepared.framing.frame_size
-    everything = np.ones((size, size), bool)
+    everything = np.ones(prepared.framing.frame_shape, bool)
     eligible = frame_mask_to_region_labels(everything, prepared, result.region, cloud.points)[2] == WORKPIECE
     cell_difference = prepared.framing.from_frame(difference, fill_value=-np.inf).ravel()
     point_cell = prepared.depth_map.point_cell

@@ -7,7 +7,8 @@ import dataclasses
 from pathlib import Path
 
 from binseg._checks import InputError, check_frame_size
-from binseg.segment import BACKENDS, add_decision_arguments, add_localize_arguments
+from binseg.segment import (BACKENDS, add_decision_arguments, add_grow_frame_argument, add_localize_arguments,
+                            grow_frame_from_args)
 
 
 def _run_evaluate(args) -> int:
@@ -16,7 +17,7 @@ def _run_evaluate(args) -> int:
 
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
                                localize=args.localize, decision_margin=args.decision_margin,
-                               refine_edges=args.refine_edges)
+                               refine_edges=args.refine_edges, grow_frame=grow_frame_from_args(args))
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "
@@ -26,7 +27,7 @@ def _run_evaluate(args) -> int:
 
 
 def _run_calibrate(args) -> int:
-    from binseg.evaluation.calibrate import calibrate_margin, validation_sources, write_calibrated
+    from binseg.evaluation.calibrate import MARGINS, calibrate_margin, validation_sources, write_calibrated
     from binseg.network.checkpoint import load_checkpoint
     from binseg.segment import Segmenter
     from binseg.training.dataset import list_scan_sources
@@ -39,10 +40,16 @@ def _run_calibrate(args) -> int:
         # the deployment, made here so the margin is measured at it and both travel in the checkpoint.
         loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
             loaded.preprocess, frame_size=check_frame_size(args.frame_size)))
+    grow_frame = grow_frame_from_args(args)
+    if grow_frame is not None:
+        # Like --frame-size: measured here, and carried in the checkpoint from now on.
+        loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
+            loaded.preprocess, max_pixel_size=grow_frame[0], max_frame_size=grow_frame[1]))
     sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
     segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
                                       decision_margin=0.0)
-    calibration = calibrate_margin(segmenter, sources, progress=not args.no_progress)
+    margins = MARGINS if args.margins is None else tuple(sorted(set(args.margins)))
+    calibration = calibrate_margin(segmenter, sources, margins=margins, progress=not args.no_progress)
     print("| margin | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
     for margin, miou, workpiece in calibration.table:
         mark = " **chosen**" if margin == calibration.margin else ""
@@ -71,6 +78,7 @@ def register(subparsers) -> None:
                         help="cell.json from `binseg cell`: points outside its interior are background, as in segment")
     add_localize_arguments(parser)
     add_decision_arguments(parser)
+    add_grow_frame_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_run_evaluate)
 
@@ -90,6 +98,10 @@ def register(subparsers) -> None:
     parser.add_argument("--frame-size", type=int, default=None, metavar="PIXELS",
                         help="run the network on frames of this side (a multiple of 32) from now on, and calibrate at "
                              "it: the pixel size rule then fits the bin to this frame (default: the checkpoint's)")
+    parser.add_argument("--margins", type=float, nargs="+", default=None, metavar="LOGITS",
+                        help="candidate margins (default -1 to 4 in steps of 0.25); one value keeps that margin and "
+                             "reports its scores, e.g. when only the frame changes")
+    add_grow_frame_argument(parser)
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     parser.add_argument("--cell", type=Path, default=None, help="cell.json from `binseg cell`, as in segment")
     add_localize_arguments(parser)

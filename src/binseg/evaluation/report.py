@@ -126,7 +126,10 @@ def report_markdown(report: dict, pictures: list[str]) -> str:
     names = list(report["iou"])
     lines = [f"# Evaluation of `{report['model']}` ({report['arch']})", "",
              f"{report['num_scans']} scans from {', '.join(report['data'])}; frame {report['preprocess']['frame_size']}, "
-             f"pixel size rule {report['preprocess']['pixel_size_rule']} ({report['preprocess']['pixel_size'] * 1000:g} mm).",
+             f"pixel size rule {report['preprocess']['pixel_size_rule']} ({report['preprocess']['pixel_size'] * 1000:g} mm)"
+             + (f", frames grown up to {report['preprocess']['max_frame_size']} where pixels would exceed "
+                f"{report['preprocess']['max_pixel_size'] * 1000:g} mm" if report['preprocess'].get('max_frame_size') else "")
+             + ".",
              "", "| metric | pixels (frame) | points (cloud) |", "|---|---|---|",
              f"| mean IoU (paper) | {_percent(report['mean_iou'])} % | {_percent(report['point_mean_iou'])} % |"]
     for name in names:

@@ -21,7 +21,8 @@ OPSET = 17
 
 
 def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
-    """Write loaded.model as ONNX with a dynamic batch axis; frame_size defaults to the checkpoint's.
+    """Write loaded.model as ONNX with dynamic batch and frame axes (frame growth runs larger frames; onnxruntime
+    is as fast on them); frame_size, the example traced, defaults to the checkpoint's.
 
     loaded : a LoadedModel (see binseg.network.checkpoint.load_checkpoint).
     """
@@ -37,7 +38,7 @@ def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
         temp = os.path.join(folder, "model.onnx")
         # dynamo=False: the TorchScript exporter needs no onnxscript, which is not in this environment.
         torch.onnx.export(model, (example,), temp, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-                          dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}},
+                          dynamic_axes={name: {0: "batch", 2: "rows", 3: "cols"} for name in (INPUT_NAME, OUTPUT_NAME)},
                           opset_version=OPSET, dynamo=False)
         import onnx
 

@@ -56,7 +56,7 @@ def _run_project(args) -> int:
     grid = prepared.depth_map.grid
     print(f"projected {summary['num_points_projected']} of {summary['num_points']} points onto "
           f"{grid.shape[0]}x{grid.shape[1]} cells at {grid.pixel_size * 1000:g} mm; "
-          f"{summary['empty_fraction']:.1%} empty cells filled; frame {prepared.framing.frame_size} -> {args.out}")
+          f"{summary['empty_fraction']:.1%} empty cells filled; frame {'x'.join(map(str, prepared.framing.frame_shape))} -> {args.out}")
     return 0
 
 

@@ -34,11 +34,15 @@ def _cells_needed(extent: float, pixel_size: float) -> int:
 
 
 def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.001, frame_size: int = 800,
-                      rule: str = "paper") -> float:
+                      rule: str = "paper", max_pixel_size: float | None = None,
+                      max_frame_size: int | None = None) -> float:
     """Pick the resolution factor r for a cloud spanning extent_xy (metres) and a frame of frame_size pixels.
 
     rule "paper": r, or 2r if both sides of the map exceed the frame at r (then the map may still be cropped).
     rule "auto": the smallest r from PIXEL_SIZE_CHOICES (and >= pixel_size) at which the whole map fits.
+        With frame growth (max_pixel_size and max_frame_size, PreprocessConfig): where that r exceeds
+        max_pixel_size, the coarsest listed r within max_pixel_size if the map fits max_frame_size at it (the
+        frame then grows, framing.fit_frame), else the smallest listed r at which it fits max_frame_size.
     rule "fixed": r as given; the map is cropped where it exceeds the frame.
 
     >>> choose_pixel_size((1.0, 0.9), pixel_size=0.001, frame_size=800)
@@ -47,6 +51,11 @@ def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.0
     0.001
     >>> choose_pixel_size((1.0, 0.5), pixel_size=0.001, frame_size=800, rule="auto")
     0.0015
+    >>> choose_pixel_size((1.2, 1.0), pixel_size=0.002, frame_size=288, rule="auto")
+    0.005
+    >>> choose_pixel_size((1.2, 1.0), pixel_size=0.002, frame_size=288, rule="auto", max_pixel_size=0.004,
+    ...                   max_frame_size=416)
+    0.004
     """
     if rule not in PIXEL_SIZE_RULES:
         raise InputError(f"pixel size rule must be one of {', '.join(PIXEL_SIZE_RULES)}, got {rule!r}")
@@ -59,14 +68,28 @@ def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.0
     if rule == "paper":
         exceeds = [_cells_needed(side, pixel_size) > frame_size for side in (width, height)]
         return float(2 * pixel_size if all(exceeds) else pixel_size)
-    for candidate in sorted({c for c in PIXEL_SIZE_CHOICES if c >= pixel_size - 1e-12} | {float(pixel_size)}):
-        if max(_cells_needed(width, candidate), _cells_needed(height, candidate)) <= frame_size:
-            return float(candidate)
+    candidates = sorted({c for c in PIXEL_SIZE_CHOICES if c >= pixel_size - 1e-12} | {float(pixel_size)})
+    fitting = _smallest_fitting(candidates, width, height, frame_size)
+    if max_frame_size is not None and max_pixel_size is not None and (fitting is None or fitting > max_pixel_size):
+        within = [c for c in candidates if c <= max_pixel_size + 1e-12]
+        if within and max(_cells_needed(width, within[-1]), _cells_needed(height, within[-1])) <= max_frame_size:
+            return float(within[-1])
+        frame_size = check_frame_size(max_frame_size)
+        fitting = _smallest_fitting(candidates, width, height, frame_size)
+    if fitting is not None:
+        return float(fitting)
     largest = max(PIXEL_SIZE_CHOICES)
     raise FrameFitError(
         f"the cloud spans {width:.3f} x {height:.3f} m, which does not fit a {frame_size}-pixel frame even at "
         f"{largest * 1000:g} mm per pixel; crop the cloud to the bin (--roi), or use a larger --frame-size"
     )
+
+
+def _smallest_fitting(candidates: list[float], width: float, height: float, frame_size: int) -> float | None:
+    for candidate in candidates:
+        if max(_cells_needed(width, candidate), _cells_needed(height, candidate)) <= frame_size:
+            return candidate
+    return None
 
 
 def robust_extent(xy: np.ndarray) -> tuple[float, float, float, float]:
@@ -214,8 +237,10 @@ def _check_scene_size(width: float, height: float, source: str) -> None:
 
 
 def fit_grid(points: np.ndarray, *, pixel_size: float = 0.001, frame_size: int = 800, rule: str = "paper",
-             roi: tuple[float, float, float, float] | None = None, finite: np.ndarray | None = None) -> Grid:
-    """The grid covering the robust XY extent of the finite points (or the roi), at the chosen pixel size.
+             roi: tuple[float, float, float, float] | None = None, finite: np.ndarray | None = None,
+             max_pixel_size: float | None = None, max_frame_size: int | None = None) -> Grid:
+    """The grid covering the robust XY extent of the finite points (or the roi), at the chosen pixel size
+    (choose_pixel_size, with its frame growth where max_pixel_size and max_frame_size are given).
 
     points : (N, 3) float ndarray — metres, z up; NaN rows are ignored.
     roi : (x_min, x_max, y_min, y_max) metres, or None for the robust extent of the points (robust_extent:
@@ -250,7 +275,8 @@ def fit_grid(points: np.ndarray, *, pixel_size: float = 0.001, frame_size: int =
             raise InputError(f"roi must be (x_min, x_max, y_min, y_max) with max > min, got {roi}")
         source = "roi"
     _check_scene_size(x_max - x_min, y_max - y_min, source)
-    size = choose_pixel_size((x_max - x_min, y_max - y_min), pixel_size=pixel_size, frame_size=frame_size, rule=rule)
+    size = choose_pixel_size((x_max - x_min, y_max - y_min), pixel_size=pixel_size, frame_size=frame_size, rule=rule,
+                             max_pixel_size=max_pixel_size, max_frame_size=max_frame_size)
     shape = (_cells_needed(y_max - y_min, size), _cells_needed(x_max - x_min, size))
     if shape[0] * shape[1] > MAX_GRID_CELLS:
         raise GridSizeError(

@@ -8,6 +8,7 @@ import io
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import lightning as L
@@ -56,10 +57,12 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
                                                       split_file=config.split_file)
     if rank_zero_only.rank == 0:  # the other ranks start when rank 0 may already be writing into out
         _check_run_folder(out, resume=config.resume)
-    frame_preprocess = preprocess
+    # Training frames keep the trained frame size (frames of one size batch together; the loss sees crops of
+    # them anyway): frame growth is an inference setting that the checkpoint carries on.
+    frame_preprocess = replace(preprocess, max_pixel_size=None, max_frame_size=None)
     if config.cell is not None:
         # The cell fixes what is shown (its roi) and what is background (all outside its interior).
-        train_sources, val_sources, frame_preprocess = _restrict_to_cell(train_sources, val_sources, preprocess,
+        train_sources, val_sources, frame_preprocess = _restrict_to_cell(train_sources, val_sources, frame_preprocess,
                                                                          config.cell)
     elif config.context and config.view == "whole":
         train_sources = frames.vary_context(train_sources, seed=config.seed)
@@ -168,7 +171,6 @@ def _restrict_to_cell(train_sources, val_sources, preprocess: PreprocessConfig, 
     """(train, val, frame preprocessing) for training on a cell: the frames cover the cell's roi (unless
     the preprocessing has its own) and every measured point outside the cell's interior is background."""
     import hashlib
-    from dataclasses import replace
 
     from binseg.localization.cell import read_cell
     from binseg.training.dataset import ScanSource
