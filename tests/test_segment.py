@@ -263,6 +263,19 @@ def test_a_wide_view_without_a_bin_is_segmented_in_its_centre_at_the_coarsest_pi
     kept_x = x_min + 0.01 * (-col_offset + np.array([0, 63]))
     beyond = (points[:, 0] < kept_x[0] - 0.005) | (points[:, 0] > kept_x[1] + 0.005)
     assert beyond.sum() > 1000 and np.all(labels[beyond] == BACKGROUND)
+    # Frame growth is for a roi: the whole view falls back to the same centre in the same 64 frame.
+    out_grow = tmp_path / "out_grow"
+    assert main(["segment", str(tmp_path / "big.npy"), "--model", str(tiny_model), "--out", str(out_grow),
+                 "--grow-frame", "10", "128"]) == 0
+    assert json.loads((out_grow / "report.json").read_text())["framing"]["frame_shape"] == [64, 64]
+    assert np.array_equal(np.load(out_grow / "labels.npy"), labels)
+    # Given as a roi, the 2 m are 201 cells at 10 mm: whole in a frame grown to 224 (the next multiple of 32).
+    out_grown_roi = tmp_path / "out_grown_roi"
+    assert main(["segment", str(tmp_path / "big.npy"), "--model", str(tiny_model), "--out", str(out_grown_roi),
+                 "--roi", "0", "2", "0", "2", "--grow-frame", "10", "224"]) == 0
+    grown = json.loads((out_grown_roi / "report.json").read_text())
+    assert grown["framing"]["frame_shape"] == [224, 224] and grown["grid"]["pixel_size"] == 0.01
+    assert grown["framing"]["offset"] == [11, 11] and grown["grid"]["shape"] == [201, 201]
     # A roi the user gives is kept as given: too large for the frame, it is refused, naming what segment has.
     capsys.readouterr()
     out_roi = tmp_path / "out_roi"

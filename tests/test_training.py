@@ -315,6 +315,28 @@ def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
         train(out=tmp_path / "other", hyper={"base_channels": 8, "levels": 2}, **options)
 
 
+def test_training_frames_keep_the_trained_frame_and_the_checkpoint_keeps_frame_growth(toy_data, tmp_path):
+    # Frames of one size batch together: a preprocessing with frame growth trains on frame_size frames (here 32,
+    # the 61-cell toy bins cropped), and the checkpoint carries the growth on, so segment frames a roi whole (64).
+    from dataclasses import replace
+
+    from binseg.network.checkpoint import load_checkpoint
+    from binseg.segment import Segmenter
+    from binseg.training import train
+
+    grown = replace(PREPROCESS, frame_size=32, max_pixel_size=0.001, max_frame_size=64)
+    best = train(data=[toy_data[0]], out=tmp_path / "run", preprocess=grown, cache_dir=tmp_path / "c",
+                 progress=False, epochs=1, batch_size=8, hyper={"base_channels": 4, "levels": 2}, augment=False,
+                 context=False, view="whole")
+    frames = sorted((tmp_path / "c").rglob("*.npz"))
+    assert frames and all(np.load(f)["frame"].shape == (32, 32) for f in frames)
+    assert load_checkpoint(best).preprocess == grown
+    scan = make_toy_scene(seed=3, bin_size=(0.06, 0.06), wall_height=0.02, wall_thickness=0.003, num_parts=3,
+                          part_size=(0.016, 0.01))
+    result = Segmenter.load(best, roi=(-0.03, 0.03, -0.03, 0.03)).segment(scan.points)
+    assert result.frame_mask.shape == (64, 64) and result.prepared.framing.cells_in_frame().all()
+
+
 @pytest.mark.parametrize("hyper, message", [("levels=9", "hyperparameter levels of arch 'unet' must be in 1..6, got 9"),
                                             ("base_channels=-4", "base_channels of arch 'unet' must be in 1..256"),
                                             ("base_channels=100000", "must be in 1..256")])
