@@ -34,11 +34,12 @@ class PreprocessConfig:
     input_channels : the network's input channels, one of framing.INPUT_CHANNELS: ("height",) (the encoded
         heights) or ("height", "slope") (and their local slope, framing.slope_channel); the model takes
         len(input_channels) channels. A record without it (every model before issue 10) is ("height",).
-    max_pixel_size, max_frame_size : frame growth (rule "auto"; both None: the frame is always frame_size). A
-        map that fits frame_size only at a pixel coarser than max_pixel_size is projected at the coarsest listed
-        size within it instead, and the frame grows (in steps of 32) to hold it, up to max_frame_size; beyond
-        that, the rule's pixel at max_frame_size. A fully convolutional network runs on any frame, while a part
-        seen at coarse pixels is lost (docs/MODEL.md, "Frame growth"). Absent from records written before.
+    max_pixel_size, max_frame_size : frame growth, for a roi only (the located bin, a cell, --roi; both None:
+        the frame is always frame_size). A map larger than frame_size gets the smallest frame of multiples of 32
+        that holds it, each side at most max_frame_size. Under rule "auto", a map that fits frame_size only at a
+        pixel coarser than max_pixel_size is projected at the coarsest listed size within it instead (beyond
+        max_frame_size: the rule's pixel at max_frame_size). A fully convolutional network runs on any frame,
+        while a part seen at coarse pixels is lost (docs/MODEL.md, "Frame growth"). Absent from older records.
     """
 
     pixel_size: float = DEFAULT_PIXEL_SIZE
