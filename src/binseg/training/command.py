@@ -74,7 +74,7 @@ def _run_export(args) -> int:
     channels = len(loaded.preprocess.input_channels)
     check = np.random.default_rng(0).normal(size=(1, channels, size, size)).astype(np.float32)
     difference = float(np.abs(OnnxModel(path).predict_logits(check) - predict_logits(loaded.model, check)).max())
-    print(f"exported {loaded.arch} ({size}x{size} frames, dynamic batch) -> {path}; "
+    print(f"exported {loaded.arch} (checked on {size}x{size} frames; dynamic batch and frame axes) -> {path}; "
           f"max |onnxruntime - torch| = {difference:.2e}")
     return 0
 
