@@ -247,6 +247,26 @@ def test_bad_models_exit_2_without_output(tmp_path, capsys, scene):
         assert not out.exists()
 
 
+def test_a_located_bin_too_large_for_the_frame_is_segmented_in_its_centre_not_refused(tiny_model):
+    # A 1.0 x 0.7 m tote needs 105 cells at 10 mm: more than the tiny model's 64 frame. A roi the user gives that
+    # large is refused (below); a located one is not the user's to change: its centre 0.64 m is segmented, its
+    # interior still limits the workpiece, and the points beyond the frame are background.
+    from binseg.localization.scenes import ToteScene, make_tote_scene
+
+    points = make_tote_scene(ToteScene(inner_half_xy=(0.5, 0.35), num_parts=6, spacing=0.008))
+    result = Segmenter.load(tiny_model, localize=True, track_bin=False).segment(points)
+    assert result.region is not None and result.region.is_bin
+    assert "of the located bin" in result.view and result.prepared.depth_map.grid.pixel_size == 0.01
+    assert result.frame_mask.shape == (64, 64)
+    finite = np.isfinite(points).all(axis=1)
+    outside = finite & ~result.region.interior_mask(points)
+    cell = result.prepared.depth_map.point_cell
+    in_frame = result.prepared.framing.cells_in_frame().ravel()
+    cropped = (cell >= 0) & ~in_frame[np.maximum(cell, 0)]
+    assert outside.any() and np.all(result.labels[outside] == BACKGROUND)
+    assert cropped.sum() > 100 and np.all(result.labels[cropped] == BACKGROUND)
+
+
 def test_a_wide_view_without_a_bin_is_segmented_in_its_centre_at_the_coarsest_pixel(tmp_path, tiny_model, capsys):
     # 2 m of cloud does not fit 64 pixels even at 10 mm per pixel, and there is no bin to crop to: the centre
     # 0.64 m is segmented at 10 mm pixels, and everything beyond the frame is background.

@@ -251,9 +251,13 @@ class Segmenter:
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
-            if region is not None or config.roi is not None:
+            if region is not None and region is located:
+                result = self._segment_large_bin(cloud, config, located)
+            elif region is not None or config.roi is not None:
                 raise FrameFitError(_model_frame_message(error, config)) from None
-            result = self._segment_wide_view(cloud, config, _located_bin(cloud) if located is _NOT_TRIED else located)
+            else:
+                result = self._segment_wide_view(cloud, config,
+                                                 _located_bin(cloud) if located is _NOT_TRIED else located)
         timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
         return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
                        localization=localization)
@@ -269,6 +273,19 @@ class Segmenter:
         """Drop the tracked bin (e.g. after changing the bin): the next scan detects it afresh."""
         with self._tracker_lock:
             self._tracker.reset()
+
+    def _segment_large_bin(self, cloud: PointCloud, config: PreprocessConfig, located) -> Segmentation:
+        """A located bin larger than the frame holds even at the coarsest pixel size (a detection that took a
+        conveyor or a whole pallet for the bin, or a very large bin): its interior still limits the workpiece,
+        and the centre of its roi is segmented at that size (the cells beyond the frame are background). Only
+        a roi the user gives is refused instead, since the user can change it."""
+        largest = max(PIXEL_SIZE_CHOICES)
+        result = segment_cloud(cloud, self._predict_logits, replace(config, roi=tuple(located.roi), pixel_size=largest,
+                                                                    pixel_size_rule="fixed"),
+                               region=located, decision_margin=self.decision_margin, refine_edges=self.refine_edges)
+        rows, cols = result.prepared.framing.frame_shape
+        return replace(result, view=f"the centre {cols * largest:g} x {rows * largest:g} m of the located bin (it does "
+                                    "not fit the frame)")
 
     def _segment_wide_view(self, cloud: PointCloud, config: PreprocessConfig, located) -> Segmentation:
         """A view wider than the frame holds (a wide sensor far away): the located bin (a BinDetection, or
