@@ -195,7 +195,7 @@ class Framing:
     """Placement of a grid-shaped map in the network frame by zero-padding or cropping.
 
     grid_shape : (rows, cols) of the map.
-    frame_size : side s_r of the square frame, pixels.
+    frame_size : the model's frame side s_r, pixels: the frame is that square unless it grew (frame_shape).
     offset : (row, col) of grid cell (0, 0) inside the frame; negative where the map was cropped.
     frame_shape : (rows, cols) of the frame: (frame_size, frame_size) unless the frame grew to hold a larger map
         (framing.fit_frame with max_frame_size), then the smallest multiples of 32 that hold it.
