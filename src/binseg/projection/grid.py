@@ -72,7 +72,7 @@ def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.0
     fitting = _smallest_fitting(candidates, width, height, frame_size)
     if max_frame_size is not None and max_pixel_size is not None and (fitting is None or fitting > max_pixel_size):
         within = [c for c in candidates if c <= max_pixel_size + 1e-12]
-        if within and max(_cells_needed(width, within[-1]), _cells_needed(height, within[-1])) <= max_frame_size:
+        if within and _fits(within[-1], width, height, max_frame_size):
             return float(within[-1])
         frame_size = check_frame_size(max_frame_size)
         fitting = _smallest_fitting(candidates, width, height, frame_size)
@@ -85,11 +85,12 @@ def choose_pixel_size(extent_xy: tuple[float, float], *, pixel_size: float = 0.0
     )
 
 
+def _fits(pixel_size: float, width: float, height: float, frame_size: int) -> bool:
+    return max(_cells_needed(width, pixel_size), _cells_needed(height, pixel_size)) <= frame_size
+
+
 def _smallest_fitting(candidates: list[float], width: float, height: float, frame_size: int) -> float | None:
-    for candidate in candidates:
-        if max(_cells_needed(width, candidate), _cells_needed(height, candidate)) <= frame_size:
-            return candidate
-    return None
+    return next((c for c in candidates if _fits(c, width, height, frame_size)), None)
 
 
 def robust_extent(xy: np.ndarray) -> tuple[float, float, float, float]:
