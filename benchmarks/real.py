@@ -42,10 +42,11 @@ def main() -> None:
 
     segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
                                decision_margin=args.decision_margin, track_bin=args.track,
-                               refine_edges=args.refine_edges)
+                               refine_edges=args.refine_edges, height_prior=args.height_prior)
     scans = read_dataset_scans(args.data)
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
-          f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}; edge points refined: "
+          f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}; height prior: "
+          f"{segmenter.height_prior:g}; edge points refined: "
           f"{segmenter.refine_edges}\n")
     print("| scan | points | workpiece share | background IoU | workpiece IoU | mean IoU | ms |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")

@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # frame288 | grow (frame growth, an option) | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # prior | frame288 | grow (frame growth, an option) | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, prior, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -250,7 +250,7 @@ if [[ $STEP == refresh || $STEP == all ]]; then
   cp "$DATA/stage10_f288.pt" src/binseg/models/default.pt
 fi
 
-# Stage 11 (shipped; session 2026-12-18 #8, docs/MODEL.md): stage 10 on 288-pixel frames, trained 40 minutes more
+# Stage 11 (the shipped weights; session 2026-12-18 #8, docs/MODEL.md): stage 10 on 288-pixel frames, trained 40 minutes more
 # on frames prepared at 288 (the same data and split seed), its last epoch calibrated on the run's validation scans.
 if [[ $STEP == frame288 || $STEP == all ]]; then
   FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
@@ -268,6 +268,15 @@ if [[ $STEP == grow ]]; then
   FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
   "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --grow-frame 4 416 --margins 0.5 \
     --out "$DATA/stage11_grow.pt" --no-progress
+fi
+
+# Shipped (session 2026-12-18 #11, docs/MODEL.md "Height prior"): stage 11's weights and margin (0.5), and the
+# bias the height prior adds to the workpiece logit (1.5), measured on the same validation scans.
+if [[ $STEP == prior || $STEP == all ]]; then
+  FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
+  "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --margins 0.5 --height-priors \
+    --out "$DATA/stage11_prior.pt" --no-progress
+  cp "$DATA/stage11_prior.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then

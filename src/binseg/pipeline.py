@@ -18,6 +18,7 @@ from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.filling import fill_holes, remove_spikes
 from binseg.framing import encode_heights, fit_frame, frame_channels
+from binseg.height_prior import height_prior_cells
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
 from binseg.projection.edges import refine_edge_labels
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
@@ -144,9 +145,10 @@ def floor_heights(grid, floor_plane) -> np.ndarray:
     return (-(a * xs[None, :] + b * ys[:, None] + d) / c).astype(np.float32)
 
 
-def logits_to_frame_mask(logits: np.ndarray, margin: float = 0.0) -> np.ndarray:
+def logits_to_frame_mask(logits: np.ndarray, margin: float = 0.0, *, bias: np.ndarray | None = None) -> np.ndarray:
     """The decision rule: (..., 2, s, s) logits -> (..., s, s) bool, workpiece where its logit is larger than
-    the background's by strictly more than `margin`.
+    the background's by strictly more than `margin`; bias (s, s), if given, is added to the workpiece logit
+    first (the height prior's vote, binseg.height_prior).
 
     margin 0 is argmax (a tie goes to background, as argmax's first maximum does), which training reports its
     validation IoU with, and the conservative one for a robot (a pixel the network cannot decide on is not
@@ -157,11 +159,23 @@ def logits_to_frame_mask(logits: np.ndarray, margin: float = 0.0) -> np.ndarray:
     [[False, True, False]]
     >>> logits_to_frame_mask(np.array([[[0.0, 0.0, 0.0]], [[0.5, 2.0, -1.0]]]), margin=1.0).tolist()
     [[False, True, False]]
+    >>> logits_to_frame_mask(np.array([[[0.0, 0.0, 0.0]], [[0.5, 2.0, -1.0]]]), margin=1.0,
+    ...                      bias=np.array([[1.0, 0.0, 1.0]])).tolist()
+    [[True, True, False]]
     """
     logits = np.asarray(logits)
+    if bias is not None:
+        return logits[..., WORKPIECE, :, :] - logits[..., BACKGROUND, :, :] + bias > margin
     if margin == 0.0:
         return logits[..., WORKPIECE, :, :] > logits[..., BACKGROUND, :, :]
     return logits[..., WORKPIECE, :, :] - logits[..., BACKGROUND, :, :] > margin
+
+
+def frame_height_prior(prepared: Preprocessed, region) -> np.ndarray | None:
+    """(s, s) bool frame of the height prior's cells (binseg.height_prior), False on padding; None without a
+    region or where it has no floor outline."""
+    cells = height_prior_cells(region, prepared.depth_map.grid, prepared.filled)
+    return None if cells is None else prepared.framing.to_frame(cells, fill_value=False)
 
 
 def frame_mask_to_cells(frame_mask: np.ndarray, prepared: Preprocessed) -> np.ndarray:
@@ -198,6 +212,8 @@ class Segmentation:
     view : what the grid covers: "whole view" (the robust extent of the points), "roi", "bin" (the region's
         roi), or the located bin's surroundings when the whole view did not fit the frame (binseg.segment).
     frame_logits : (2, s, s) float32 logits of the frame (binseg.evaluation.calibrate sweeps margins on them).
+    frame_prior : (s, s) bool, the height prior's cells in the frame (binseg.height_prior), or None without a
+        region; where the height prior's bias was > 0, it was added to their workpiece logit.
     localization : how binseg.segment found the bin of this scan: "detected", "tracked" (the bin of an earlier
         scan, verified in this one: binseg.localization.track), or None (not localized).
     """
@@ -213,6 +229,7 @@ class Segmentation:
     view: str = "whole view"
     frame_logits: np.ndarray | None = None
     localization: str | None = None
+    frame_prior: np.ndarray | None = None
 
     @property
     def num_workpiece(self) -> int:
@@ -221,7 +238,8 @@ class Segmentation:
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
                   config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None,
-                  decision_margin: float = 0.0, refine_edges: bool = True) -> Segmentation:
+                  decision_margin: float = 0.0, refine_edges: bool = True,
+                  height_prior_bias: float = 0.0) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, C, s, s) float32 network inputs -> (B, 2, s, s) logits (a torch model through
@@ -235,6 +253,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     decision_margin : how much larger the workpiece logit must be (logits_to_frame_mask).
     refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells nearest
         them in height and place (projection.edges); False: every point its cell's label, as in the paper.
+    height_prior_bias : logits added to the workpiece logit of the region's height-prior cells
+        (binseg.height_prior; 0: the prior is computed, for calibration, but does not vote).
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
@@ -248,17 +268,21 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     rows, cols = prepared.framing.frame_shape
     if logits.shape != (1, 2, rows, cols):
         raise InputError(f"the model must return logits of shape (1, 2, {rows}, {cols}), got {logits.shape}")
-    frame_mask = logits_to_frame_mask(logits[0], decision_margin)
     middle = time.perf_counter()
+    frame_prior = frame_height_prior(prepared, region) if region is not None else None
+    bias = height_prior_bias * frame_prior if height_prior_bias and frame_prior is not None else None
+    frame_mask = logits_to_frame_mask(logits[0], decision_margin, bias=bias)
+    decided = time.perf_counter()
     frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,
                                                                 refine_edges=refine_edges)
     end = time.perf_counter()
-    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, back_map=(end - middle) * 1e3)
+    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, prior=(decided - middle) * 1e3,
+                   back_map=(end - decided) * 1e3)
     num_missing = cloud.num_points - int(np.count_nonzero(cloud.is_valid))
     num_outside = int(np.count_nonzero(prepared.depth_map.point_cell < 0)) - num_missing
     return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
                         num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=region,
-                        view=view, frame_logits=logits[0])
+                        view=view, frame_logits=logits[0], frame_prior=frame_prior)
 
 
 def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, region, points: np.ndarray, *,

@@ -87,7 +87,7 @@ class Segmenter:
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
                  cell=None, localize: bool | None = False, decision_margin: float | None = None,
-                 track_bin: bool = True, refine_edges: bool = True):
+                 track_bin: bool = True, refine_edges: bool = True, height_prior: float | None = None):
         from binseg.localization.track import BinTracker
 
         self._predict_logits = predict_logits
@@ -102,6 +102,10 @@ class Segmenter:
         self.decision_margin = _check_margin(
             info.get("decision_margin", info.get("meta", {}).get("decision_margin", 0.0))
             if decision_margin is None else decision_margin)
+        # None: the bias the model was calibrated with (meta "height_prior_bias", `binseg calibrate`), else 0.
+        self.height_prior = _check_prior_bias(
+            info.get("height_prior_bias", info.get("meta", {}).get("height_prior_bias", 0.0))
+            if height_prior is None else height_prior)
         self.track_bin = bool(track_bin)
         self.refine_edges = bool(refine_edges)
         self._tracker, self._tracker_lock = BinTracker(), threading.Lock()
@@ -118,7 +122,7 @@ class Segmenter:
              roi: tuple[float, float, float, float] | None = None, cell=None,
              localize: bool | None = None, decision_margin: float | None = None,
              track_bin: bool = True, refine_edges: bool = True,
-             grow_frame: tuple[float, int] | None = None) -> "Segmenter":
+             grow_frame: tuple[float, int] | None = None, height_prior: float | None = None) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory), or "auto" (the
@@ -148,6 +152,9 @@ class Segmenter:
             (PreprocessConfig.max_pixel_size / max_frame_size; docs/MODEL.md, "Frame growth"); e.g.
             (0.004, 416) for bins over 1.15 m with the shipped model, at about 20 % more time there.
             None: the model's own setting.
+        height_prior : logits added to the workpiece logit of the cells that stand clear of the located floor
+            inside the bin (binseg.height_prior; docs/MODEL.md, "Height prior"); 0 turns the prior off.
+            None (default): the bias the model was calibrated with (`binseg calibrate --height-priors`), else 0.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -175,10 +182,10 @@ class Segmenter:
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
                                    pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
                                    decision_margin=decision_margin, track_bin=track_bin,
-                                   refine_edges=refine_edges, grow_frame=grow_frame)
+                                   refine_edges=refine_edges, grow_frame=grow_frame, height_prior=height_prior)
         return cls(predict, _override(config, pixel_size_rule, roi, grow_frame), info=info, backend=backend, cell=cell,
                    localize=localize, decision_margin=decision_margin, track_bin=track_bin,
-                   refine_edges=refine_edges)
+                   refine_edges=refine_edges, height_prior=height_prior)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "auto", num_threads: int | None = None,
@@ -186,7 +193,7 @@ class Segmenter:
                     roi: tuple[float, float, float, float] | None = None, cell=None,
                     localize: bool | None = None, decision_margin: float | None = None,
                     track_bin: bool = True, refine_edges: bool = True,
-                    grow_frame: tuple[float, int] | None = None) -> "Segmenter":
+                    grow_frame: tuple[float, int] | None = None, height_prior: float | None = None) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -214,7 +221,7 @@ class Segmenter:
                     return predict_logits(network, batch)
         return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi, grow_frame), info=info, backend=backend,
                    cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin,
-                   refine_edges=refine_edges)
+                   refine_edges=refine_edges, height_prior=height_prior)
 
     def segment(self, points, *, region=None, track: bool | None = None) -> Segmentation:
         """Segment one cloud.
@@ -247,7 +254,7 @@ class Segmenter:
             floor_plane = located.floor_plane
         try:
             result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
-                                   decision_margin=self.decision_margin, refine_edges=self.refine_edges)
+                                   **self._decision())
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
@@ -261,6 +268,11 @@ class Segmenter:
         timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
         return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
                        localization=localization)
+
+    def _decision(self) -> dict:
+        """segment_cloud's decision options, as this Segmenter was built with."""
+        return dict(decision_margin=self.decision_margin, refine_edges=self.refine_edges,
+                    height_prior_bias=self.height_prior)
 
     def _locate(self, cloud: PointCloud, track: bool):
         """(the bin of this scan or None, "tracked" | "detected")."""
@@ -282,7 +294,7 @@ class Segmenter:
         largest = max(PIXEL_SIZE_CHOICES)
         result = segment_cloud(cloud, self._predict_logits, replace(config, roi=tuple(located.roi), pixel_size=largest,
                                                                     pixel_size_rule="fixed"),
-                               region=located, decision_margin=self.decision_margin, refine_edges=self.refine_edges)
+                               region=located, **self._decision())
         rows, cols = result.prepared.framing.frame_shape
         return replace(result, view=f"the centre {cols * largest:g} x {rows * largest:g} m of the located bin (it does "
                                     "not fit the frame)")
@@ -297,8 +309,7 @@ class Segmenter:
             wide_roi = (float(low[0]), float(high[0]), float(low[1]), float(high[1]))
             try:
                 result = segment_cloud(cloud, self._predict_logits, replace(config, roi=wide_roi),
-                                       floor_plane=located.floor_plane, decision_margin=self.decision_margin,
-                                       refine_edges=self.refine_edges)
+                                       floor_plane=located.floor_plane, **self._decision())
                 return replace(result, view=f"the located bin + {WIDE_VIEW_MARGIN:g} m (the whole view does not "
                                             "fit the frame)")
             except FrameFitError:
@@ -307,7 +318,7 @@ class Segmenter:
         # The frame does not grow here: the centre of a binless view is a fallback, not worth a larger network run.
         result = segment_cloud(cloud, self._predict_logits, replace(config, pixel_size=largest, pixel_size_rule="fixed",
                                                                     max_pixel_size=None, max_frame_size=None),
-                               decision_margin=self.decision_margin, refine_edges=self.refine_edges)
+                               **self._decision())
         return replace(result, view=f"the centre {config.frame_size * largest:g} m of the view (it does not fit the "
                                     "frame and no bin was found)")
 
@@ -387,6 +398,18 @@ def _check_margin(margin) -> float:
     return float(margin)
 
 
+#: Height-prior biases beyond this many logits are no longer a vote: every prior cell would be workpiece.
+MAX_PRIOR_BIAS = 100.0
+
+
+def _check_prior_bias(bias) -> float:
+    if isinstance(bias, bool) or not isinstance(bias, (int, float, np.integer, np.floating)) \
+            or not (np.isfinite(bias) and 0.0 <= bias <= MAX_PRIOR_BIAS):
+        raise InputError(f"height prior bias must be a number of logits in 0..{MAX_PRIOR_BIAS:g}, got {bias!r}; "
+                         "calibrate the model again with `binseg calibrate --height-priors`")
+    return float(bias)
+
+
 def add_decision_arguments(parser) -> None:
     """--decision-margin (default: the model's calibrated margin) and --no-refine-edges, for segment and
     evaluate."""
@@ -397,6 +420,10 @@ def add_decision_arguments(parser) -> None:
                         help="give every point its pixel's label, as the paper does (default: the points of "
                              "pixels on the mask's edges take the label of the neighbouring pixels nearest them "
                              "in height)")
+    parser.add_argument("--height-prior", type=float, default=None, metavar="LOGITS",
+                        help="add this to the workpiece logit of pixels that stand clear of the located bin "
+                             "floor inside the bin (0: off; default: the bias the model was calibrated with by "
+                             "`binseg calibrate --height-priors`, else 0)")
 
 
 def _auto_backend(loaded) -> str:
@@ -475,7 +502,8 @@ def _segment_points(segmenter: Segmenter, points: np.ndarray, out: Path, start: 
     write_start = time.perf_counter()
     outputs = segmentation_outputs(points, result, input_name=input_name,
                                    model_info=dict(segmenter.info, decision_margin=segmenter.decision_margin,
-                                                   refine_edges=segmenter.refine_edges),
+                                                   refine_edges=segmenter.refine_edges,
+                                                   height_prior_bias=segmenter.height_prior),
                                    timings_ms=timings)
     report = outputs.pop(SEGMENT_FILES["report"])
     write_outputs(out, outputs)
@@ -500,7 +528,7 @@ def _run_segment(args) -> int:
                                roi=tuple(args.roi) if args.roi is not None else None,
                                cell=args.cell, localize=args.localize, decision_margin=args.decision_margin,
                                track_bin=args.track_bin, refine_edges=args.refine_edges,
-                               grow_frame=grow_frame_from_args(args))
+                               grow_frame=grow_frame_from_args(args), height_prior=args.height_prior)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)

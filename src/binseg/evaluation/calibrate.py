@@ -7,8 +7,11 @@ pixels, the network's even odds lie far on the workpiece side and argmax paints 
 the parts. The margin that maximizes the mean IoU of the labelled points on held-out scans undoes that
 shift; it is chosen on the training run's own validation scans, never on a test set.
 
-calibrate_margin(segmenter, sources) -> Calibration; write_calibrated(loaded, calibration, out) -> the
-checkpoint with meta "decision_margin" (Segmenter uses it by default)."""
+The height prior's bias (binseg.height_prior) is measured the same way, at the chosen margin.
+
+calibrate_margin(segmenter, sources) -> Calibration; calibrate_height_prior(segmenter, sources, biases) ->
+PriorCalibration; write_calibrated(loaded, calibration, out, prior=None) -> the checkpoint with meta
+"decision_margin" (and "height_prior_bias"), which Segmenter uses by default."""
 
 from __future__ import annotations
 
@@ -23,6 +26,8 @@ from binseg.types import WORKPIECE
 
 #: Margins tried, in logits (a margin m calls a pixel workpiece where its softmax probability > 1 / (1 + e^-m)).
 MARGINS = tuple(float(m) for m in np.round(np.arange(-1.0, 4.01, 0.25), 2))
+#: Height-prior biases tried by `binseg calibrate --height-priors` without values, in logits (0 = off).
+PRIOR_BIASES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -41,6 +46,30 @@ class Calibration:
                           for m, miou, wp in self.table]}
 
 
+@dataclass(frozen=True)
+class PriorCalibration:
+    """bias : the height-prior bias with the highest point mean IoU at `margin` (the smallest of equals);
+    table : (bias, point mean IoU, workpiece IoU) for every bias tried."""
+
+    bias: float
+    margin: float
+    table: tuple[tuple[float, float, float], ...]
+    num_scans: int
+
+    def to_json(self) -> dict:
+        return {"bias": self.bias, "margin": self.margin, "num_scans": self.num_scans, "objective": "point mean IoU",
+                "table": [{"bias": b, "point_mean_iou": round(miou, 5), "workpiece_iou": round(wp, 5)}
+                          for b, miou, wp in self.table]}
+
+
+def _difference(result, bias: float) -> np.ndarray:
+    """(s, s) float32 workpiece minus background logit of a Segmentation, the height prior's bias added."""
+    difference = (result.frame_logits[WORKPIECE] - result.frame_logits[1 - WORKPIECE]).astype(np.float32)
+    if bias and result.frame_prior is not None:
+        difference = difference + np.float32(bias) * result.frame_prior
+    return difference
+
+
 def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     """(eligible (N,) bool, difference (N,) float32) for one cloud run through segmenter as `segment` runs it:
     difference = workpiece minus background logit of each point's pixel, eligible = points that a large
@@ -51,8 +80,7 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
 
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
     prepared = result.prepared
-    logits = result.frame_logits
-    difference = (logits[WORKPIECE] - logits[1 - WORKPIECE]).astype(np.float32)
+    difference = _difference(result, segmenter.height_prior)
     everything = np.ones(prepared.framing.frame_shape, bool)
     eligible = frame_mask_to_region_labels(everything, prepared, result.region, cloud.points)[2] == WORKPIECE
     cell_difference = prepared.framing.from_frame(difference, fill_value=-np.inf).ravel()
@@ -73,40 +101,65 @@ def labels_at_margins(segmenter, cloud, margins):
         for margin in margins:
             yield (eligible & (difference > margin)).astype(np.uint8)
         return
-    from binseg.pipeline import frame_mask_to_region_labels, logits_to_frame_mask
+    from binseg.pipeline import frame_mask_to_region_labels
 
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
+    difference = _difference(result, segmenter.height_prior)
     for margin in margins:
-        frame_mask = logits_to_frame_mask(result.frame_logits, float(margin))
-        yield frame_mask_to_region_labels(frame_mask, result.prepared, result.region, cloud.points,
+        yield frame_mask_to_region_labels(difference > float(margin), result.prepared, result.region, cloud.points,
                                           refine_edges=True)[2]
+
+
+def labels_at_priors(segmenter, cloud, biases):
+    """Yield the (N,) uint8 point labels `segment` gives the cloud at each height-prior bias, at the
+    segmenter's margin and edge refinement, from one network run."""
+    from binseg.pipeline import frame_mask_to_region_labels
+
+    result = segmenter.segment(cloud, track=False)
+    for bias in biases:
+        frame_mask = _difference(result, float(bias)) > segmenter.decision_margin
+        yield frame_mask_to_region_labels(frame_mask, result.prepared, result.region, cloud.points,
+                                          refine_edges=segmenter.refine_edges)[2]
 
 
 def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = False) -> Calibration:
     """The margin (of `margins`) that maximizes the mean IoU of the labelled points over all `sources`
     (ScanSource list, binseg.training.dataset), pooled as benchmarks and evaluate pool them."""
+    margins = sorted(set(float(m) for m in margins))
+    best, table = _sweep(sources, margins, lambda cloud: labels_at_margins(segmenter, cloud, margins), progress)
+    return Calibration(margin=best, table=table, num_scans=len(sources), scan_keys=tuple(s.key for s in sources))
+
+
+def calibrate_height_prior(segmenter, sources, biases=PRIOR_BIASES, *, progress: bool = False) -> PriorCalibration:
+    """The height-prior bias (of `biases`, logits >= 0) that maximizes the pooled point mean IoU over `sources`
+    at the segmenter's decision margin (calibrate that first, with the prior off)."""
+    biases = sorted(set(float(b) for b in biases))
+    best, table = _sweep(sources, biases, lambda cloud: labels_at_priors(segmenter, cloud, biases), progress)
+    return PriorCalibration(bias=best, margin=segmenter.decision_margin, table=table, num_scans=len(sources))
+
+
+def _sweep(sources, values, labels_at, progress: bool):
+    """(the value with the best pooled point mean IoU, the smallest of equals; table of (value, point mean
+    IoU, workpiece IoU)) for labels_at(cloud) yielding each value's labels in order."""
     from tqdm import tqdm
 
     if not sources:
         raise InputError("calibration needs at least one labelled scan, got none")
-    margins = np.asarray(sorted(set(float(m) for m in margins)), np.float64)
-    totals = np.zeros((len(margins), 2, 2), np.int64)
+    totals = np.zeros((len(values), 2, 2), np.int64)
     for source in tqdm(sources, desc="calibrating", unit="scan", disable=not progress):
         scan = source.read()
         if scan.labels is None:
             raise InputError(f"scan {source.key} has no labels; calibration needs ground truth for every scan")
         cloud = scan.to_cloud()
         truth = point_truth(cloud)
-        for k, labels in enumerate(labels_at_margins(segmenter, cloud, margins)):
+        for k, labels in enumerate(labels_at(cloud)):
             totals[k] += confusion_matrix(labels, truth)
-    table = []
-    for margin, total in zip(margins, totals):
-        table.append((float(margin), mean_iou(total), float(iou_per_class(total)[WORKPIECE])))
+    table = tuple((float(value), mean_iou(total), float(iou_per_class(total)[WORKPIECE]))
+                  for value, total in zip(values, totals))
     if not np.isfinite([row[1] for row in table]).any():
         raise InputError(f"the {len(sources)} calibration scans hold no labelled point; give labelled scans")
-    best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), -row[0]))  # best IoU, then smallest margin
-    return Calibration(margin=best[0], table=tuple(table), num_scans=len(sources),
-                       scan_keys=tuple(s.key for s in sources))
+    best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), -row[0]))  # best IoU, then smallest value
+    return best[0], table
 
 
 def validation_sources(loaded, data: list[Path]):
@@ -132,10 +185,15 @@ def validation_sources(loaded, data: list[Path]):
     return val
 
 
-def write_calibrated(loaded, calibration: Calibration, out: Path) -> Path:
-    """The checkpoint of `loaded` with meta "decision_margin" and the calibration record, written atomically."""
+def write_calibrated(loaded, calibration: Calibration, out: Path, prior: PriorCalibration | None = None) -> Path:
+    """The checkpoint of `loaded` with meta "decision_margin" and the calibration record, written atomically;
+    with `prior`, also meta "height_prior_bias" and its record (without, the prior is off: a bias measured
+    at another margin does not carry over)."""
     from binseg.network.checkpoint import save_checkpoint
 
-    meta = dict(loaded.meta, decision_margin=calibration.margin, calibration=calibration.to_json())
+    meta = {k: v for k, v in loaded.meta.items() if k not in ("height_prior_bias", "prior_calibration")}
+    meta = dict(meta, decision_margin=calibration.margin, calibration=calibration.to_json())
+    if prior is not None:
+        meta = dict(meta, height_prior_bias=prior.bias, prior_calibration=prior.to_json())
     return save_checkpoint(Path(out), loaded.model, arch=loaded.arch, hyper=loaded.hyper,
                            preprocess=loaded.preprocess, meta=meta)

@@ -17,7 +17,8 @@ def _run_evaluate(args) -> int:
 
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
                                localize=args.localize, decision_margin=args.decision_margin,
-                               refine_edges=args.refine_edges, grow_frame=grow_frame_from_args(args))
+                               refine_edges=args.refine_edges, grow_frame=grow_frame_from_args(args),
+                               height_prior=args.height_prior)
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "
@@ -27,9 +28,10 @@ def _run_evaluate(args) -> int:
 
 
 def _run_calibrate(args) -> int:
-    from binseg.evaluation.calibrate import MARGINS, calibrate_margin, validation_sources, write_calibrated
+    from binseg.evaluation.calibrate import (MARGINS, PRIOR_BIASES, calibrate_height_prior, calibrate_margin,
+                                             validation_sources, write_calibrated)
     from binseg.network.checkpoint import load_checkpoint
-    from binseg.segment import Segmenter
+    from binseg.segment import MAX_PRIOR_BIAS, Segmenter
     from binseg.training.dataset import list_scan_sources
 
     if args.model.suffix.lower() == ".onnx":
@@ -45,18 +47,32 @@ def _run_calibrate(args) -> int:
         # Like --frame-size: measured here, and carried in the checkpoint from now on.
         loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
             loaded.preprocess, max_pixel_size=grow_frame[0], max_frame_size=grow_frame[1]))
+    biases = None if args.height_priors is None else tuple(args.height_priors) or PRIOR_BIASES
+    if biases is not None and not all(0.0 <= b <= MAX_PRIOR_BIAS for b in biases):
+        raise InputError(f"--height-priors must lie in 0..{MAX_PRIOR_BIAS:g} logits, got {list(biases)}")
     sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
     segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
-                                      decision_margin=0.0)
+                                      decision_margin=0.0, height_prior=0.0)
     margins = MARGINS if args.margins is None else tuple(sorted(set(args.margins)))
     calibration = calibrate_margin(segmenter, sources, margins=margins, progress=not args.no_progress)
-    print("| margin | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
-    for margin, miou, workpiece in calibration.table:
-        mark = " **chosen**" if margin == calibration.margin else ""
-        print(f"| {margin:g} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
-    path = write_calibrated(loaded, calibration, args.out)
-    print(f"{calibration.num_scans} scans: decision margin {calibration.margin:g} -> {path}")
+    _print_table("margin", calibration.table, calibration.margin)
+    prior = None
+    if biases is not None:
+        # Measured at the chosen margin, which was measured with the prior off.
+        segmenter.decision_margin = calibration.margin
+        prior = calibrate_height_prior(segmenter, sources, biases, progress=not args.no_progress)
+        _print_table("height prior", prior.table, prior.bias)
+    path = write_calibrated(loaded, calibration, args.out, prior)
+    chosen = "off" if prior is None else f"{prior.bias:g}"
+    print(f"{calibration.num_scans} scans: decision margin {calibration.margin:g}, height prior {chosen} -> {path}")
     return 0
+
+
+def _print_table(name: str, table, chosen: float) -> None:
+    print(f"| {name} | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
+    for value, miou, workpiece in table:
+        mark = " **chosen**" if value == chosen else ""
+        print(f"| {value:g} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
 
 
 def register(subparsers) -> None:
@@ -101,6 +117,9 @@ def register(subparsers) -> None:
     parser.add_argument("--margins", type=float, nargs="+", default=None, metavar="LOGITS",
                         help="candidate margins (default -1 to 4 in steps of 0.25); one value keeps that margin and "
                              "reports its scores, e.g. when only the frame changes")
+    parser.add_argument("--height-priors", type=float, nargs="*", default=None, metavar="LOGITS",
+                        help="then measure the height prior's bias (binseg.height_prior) at the chosen margin among "
+                             "these candidates (no value: 0, 0.5, 1, 1.5, 2, 3, 4, 6, 100; default: the prior is off)")
     add_grow_frame_argument(parser)
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     parser.add_argument("--cell", type=Path, default=None, help="cell.json from `binseg cell`, as in segment")

@@ -48,7 +48,8 @@ def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
     entry.value = json.dumps({"arch": loaded.arch, "hyper": loaded.hyper, "frame_size": frame_size,
                               "preprocess": loaded.preprocess.to_json(), "class_names": list(loaded.class_names),
                               "localize": bool(loaded.meta.get("localize", False)),
-                              "decision_margin": float(loaded.meta.get("decision_margin", 0.0))})
+                              "decision_margin": float(loaded.meta.get("decision_margin", 0.0)),
+                              "height_prior_bias": float(loaded.meta.get("height_prior_bias", 0.0))})
     return atomic_write_bytes(path, proto.SerializeToString())
 
 

@@ -1,0 +1,184 @@
+"""The height prior (binseg.height_prior) against hand-computed answers: its cells cell by cell with an
+independent point-in-polygon test (matplotlib) and the plane formula; its bias in the decision with the
+height-rule stand-in model (tests/height_rule.py: workpiece minus background logit = standardized height),
+where a low box below the margin is tipped to workpiece exactly when bias + its value exceeds the margin and
+it lies over the floor outline; and `binseg calibrate --height-priors` choosing that smallest bias."""
+
+import importlib.util
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from matplotlib.path import Path as PolygonPath
+
+from binseg.height_prior import MIN_HEIGHT, NOISE_SIGMAS, floor_outline_cells, height_prior_cells
+from binseg.types import WORKPIECE, Grid, PointCloud
+
+
+def _star(rng, centre=(0.0, 0.0), radius=0.3, vertices=40):
+    angles = np.sort(rng.uniform(0, 2 * np.pi, vertices))
+    radii = radius * rng.uniform(0.6, 1.0, vertices)
+    return np.column_stack([centre[0] + radii * np.cos(angles), centre[1] + radii * np.sin(angles)])
+
+
+def _centres(grid):
+    xs, ys = grid.cell_centres()
+    x, y = np.meshgrid(xs, ys)
+    return x, y
+
+
+def test_floor_outline_cells_are_the_cells_whose_centre_is_inside():
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        grid = Grid(origin_xy=(-0.35 + rng.uniform(0, 0.01), -0.3), pixel_size=rng.uniform(0.002, 0.01),
+                    shape=(int(rng.integers(50, 200)), int(rng.integers(50, 200))))
+        polygon = _star(rng, vertices=int(rng.integers(3, 150)))
+        x, y = _centres(grid)
+        expected = PolygonPath(polygon).contains_points(np.column_stack([x.ravel(), y.ravel()])).reshape(x.shape)
+        got = floor_outline_cells(polygon, grid)
+        assert np.array_equal(got, expected), trial
+    # By hand: a 2 x 2 square of 1 m cells, a triangle holding the centres (0, 0), (1, 0) and (0, 1).
+    grid = Grid(origin_xy=(0.0, 0.0), pixel_size=1.0, shape=(2, 2))
+    triangle = np.array([[-0.5, -0.5], [1.7, -0.5], [-0.5, 1.7]])
+    assert floor_outline_cells(triangle, grid).tolist() == [[True, True], [True, False]]
+
+
+def test_prior_cells_by_hand():
+    rng = np.random.default_rng(5)
+    grid = Grid(origin_xy=(-0.2, -0.15), pixel_size=0.005, shape=(60, 80))
+    x, y = _centres(grid)
+    plane = np.array([0.02, -0.01, 1.0, -0.9])
+    plane /= np.linalg.norm(plane[:3])
+    floor = -(plane[0] * x + plane[1] * y + plane[3]) / plane[2]
+    filled = (floor + rng.uniform(-0.01, 0.2, x.shape)).astype(np.float32)
+    polygon = _star(rng, radius=0.14)
+    region = SimpleNamespace(floor_polygon_xy=polygon, floor_plane=plane, floor_z=0.9, rim_z=1.05, noise=0.0)
+    inside = PolygonPath(polygon).contains_points(np.column_stack([x.ravel(), y.ravel()])).reshape(x.shape)
+    for noise, threshold in ((0.0, MIN_HEIGHT), (0.004, NOISE_SIGMAS * 0.004)):
+        region.noise = noise
+        height = plane[0] * x + plane[1] * y + plane[2] * filled.astype(np.float64) + plane[3]
+        expected = inside & (height > threshold) & (height < 0.15)
+        assert np.array_equal(height_prior_cells(region, grid, filled), expected), noise
+        assert 0 < expected.sum() < inside.sum()
+    # A flat work surface (rim = floor) has no prior; a region without a floor outline has none to give.
+    assert not height_prior_cells(SimpleNamespace(**{**vars(region), "rim_z": 0.9}), grid, filled).any()
+    assert height_prior_cells(SimpleNamespace(**{**vars(region), "floor_polygon_xy": polygon[:2]}), grid, filled) is None
+    assert height_prior_cells(None, grid, filled) is None
+
+
+pytest.importorskip("torch")
+
+from binseg.cli import main  # noqa: E402
+from binseg.io import layout  # noqa: E402
+from binseg.io.layout import Scan  # noqa: E402
+from binseg.localization.cell import Cell  # noqa: E402
+from binseg.network.checkpoint import load_checkpoint  # noqa: E402
+from binseg.segment import Segmenter  # noqa: E402
+from height_rule import box_scene, save_height_rule_checkpoint  # noqa: E402
+
+TALL, LOW = (0.010, 0.040, 0.050, 0.076), (0.060, 0.084, 0.010, 0.030)
+SCENE = (0.0, 0.1, 0.0, 0.08)
+
+
+@pytest.fixture(scope="module")
+def rule_model(tmp_path_factory):
+    return save_height_rule_checkpoint(tmp_path_factory.mktemp("rule") / "rule.pt")
+
+
+def _scene(low_is_workpiece=True):
+    """The floor (z = 0) with a 20 mm box and an 8 mm one; both workpiece (or the tall one only)."""
+    cloud = box_scene(boxes=(TALL, LOW))
+    x, y = cloud.points[:, 0], cloud.points[:, 1]
+    on_low = (x >= LOW[0]) & (x <= LOW[1]) & (y >= LOW[2]) & (y <= LOW[3])
+    points = cloud.points.copy()
+    points[on_low, 2] = 0.008
+    labels = cloud.labels.copy() if low_is_workpiece else np.where(on_low, 0, cloud.labels).astype(np.uint8)
+    return PointCloud(points, labels=labels), on_low
+
+
+def _values(z):
+    """The rule model's logit difference: the standardized height (one point per cell, no holes)."""
+    z = z.astype(np.float64)
+    return (z - z.mean()) / z.std()
+
+
+def _cell(floor_polygon):
+    return Cell(kind="bin", floor_plane=np.array([0.0, 0.0, 1.0, 0.0]), support_plane=None,
+                inner_polygon_xy=np.array([[-0.01, -0.01], [0.11, -0.01], [0.11, 0.09], [-0.01, 0.09]]),
+                floor_polygon_xy=np.asarray(floor_polygon, np.float64), rim_z=0.05, floor_z=0.0, roi=SCENE)
+
+
+WHOLE_FLOOR = [[-0.005, -0.005], [0.105, -0.005], [0.105, 0.085], [-0.005, 0.085]]
+LEFT_FLOOR = [[-0.005, -0.005], [0.05, -0.005], [0.05, 0.085], [-0.005, 0.085]]  # the low box lies right of it
+
+
+def test_the_bias_tips_cells_over_the_floor_by_the_margin(rule_model):
+    cloud, on_low = _scene()
+    value = _values(cloud.points[:, 2])
+    low, tall = value[on_low][0], value[(cloud.labels == WORKPIECE) & ~on_low][0]
+    margin = (low + tall) / 2
+    needed = margin - low  # the low box is workpiece iff low + bias > margin
+    for floor, bias, low_flips in ((WHOLE_FLOOR, 0.0, False), (WHOLE_FLOOR, needed - 0.05, False),
+                                   (WHOLE_FLOOR, needed + 0.05, True), (WHOLE_FLOOR, 100.0, True),
+                                   (LEFT_FLOOR, 100.0, False)):
+        segmenter = Segmenter.load(rule_model, decision_margin=margin, height_prior=bias, cell=_cell(floor))
+        result = segmenter.segment(cloud.points)
+        expected = (value > margin) | (on_low & low_flips)
+        assert np.array_equal(result.labels == WORKPIECE, expected), (floor is LEFT_FLOOR, bias)
+        # The floor itself (0 mm) never is prior: only the boxes, over the outline.
+        prior_cells = result.prepared.framing.from_frame(result.frame_prior, fill_value=False)
+        assert prior_cells.sum() == (np.count_nonzero(value > 0) if floor is WHOLE_FLOOR else
+                                     np.count_nonzero((value > 0) & ~on_low))
+    with pytest.raises(Exception, match="height prior bias must be a number"):
+        Segmenter.load(rule_model, height_prior=-1.0)
+
+
+def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, tmp_path):
+    cloud, on_low = _scene()
+    value = _values(cloud.points[:, 2])
+    low, tall = value[on_low][0], value[(cloud.labels == WORKPIECE) & ~on_low][0]
+    margin = 0.25 * np.floor(4 * (low + tall) / 2)  # a candidate margin between the boxes' values
+    assert low < margin < tall
+    biases = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+    expected = min(b for b in biases if low + b > margin)
+    data = tmp_path / "data"
+    layout.write_dataset_info(data, {"source": "test"})
+    layout.write_scan(data, 0, Scan(name="boxes", points=cloud.points, labels=cloud.labels, meta={}))
+    cell = tmp_path / "cell.json"
+    cell.write_text(json.dumps(_cell(WHOLE_FLOOR).to_json()))
+    out = tmp_path / "prior.pt"
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
+                 "--cell", str(cell), "--margins", str(margin), "--height-priors", *map(str, biases),
+                 "--no-progress"]) == 0
+    meta = load_checkpoint(out).meta
+    assert meta["decision_margin"] == margin and meta["height_prior_bias"] == expected
+    assert meta["prior_calibration"]["table"][0]["point_mean_iou"] < 1.0  # bias 0 misses the low box
+    backends = ("torch", "onnx") if importlib.util.find_spec("onnxruntime") else ("torch",)
+    for backend in backends:
+        segmenter = Segmenter.load(out, backend=backend, cell=cell)
+        assert segmenter.height_prior == expected, backend
+        assert np.array_equal(segmenter(cloud.points), cloud.labels), backend
+    if "onnx" in backends:
+        from binseg.network.export import export_onnx
+
+        onnx_path = export_onnx(load_checkpoint(out), tmp_path / "prior.onnx")
+        assert Segmenter.load(onnx_path, backend="onnx").height_prior == expected
+    # segment records the bias, and --height-prior 0 turns the prior off (the low box is background again).
+    npy = tmp_path / "scan.npy"
+    np.save(npy, cloud.points)
+    for option, workpiece in (([], int(cloud.labels.sum())), (["--height-prior", "0"], int((value > margin).sum()))):
+        folder = tmp_path / f"seg{len(option)}"
+        assert main(["segment", str(npy), "--model", str(out), "--cell", str(cell), "--out", str(folder),
+                     *option]) == 0
+        report = json.loads((folder / "report.json").read_text())
+        assert report["counts"]["workpiece_points"] == workpiece, option
+        assert report["model"]["height_prior_bias"] == (expected if not option else 0.0)
+    # Calibrating the margin alone writes the prior off: a bias measured at another margin does not carry over.
+    again = tmp_path / "again.pt"
+    assert main(["calibrate", "--model", str(out), "--data", str(data), "--out", str(again), "--all-scans",
+                 "--cell", str(cell), "--margins", str(margin), "--no-progress"]) == 0
+    assert "height_prior_bias" not in load_checkpoint(again).meta
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(tmp_path / "bad.pt"),
+                 "--all-scans", "--height-priors", "-1", "--no-progress"]) == 2
+    assert not (tmp_path / "bad.pt").exists()
