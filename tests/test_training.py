@@ -515,7 +515,17 @@ def test_a_cell_makes_training_labels_background_outside_its_interior(toy_data, 
     assert main(["train", str(toy_data[1]), "--out", str(out), "--cell", str(cell_file), "--epochs", "1",
                  "--frame-size", "64", "--pixel-size-rule", "fixed", "--base-channels", "4", "--hyper", "levels=2",
                  "--batch-size", "3", "--cache-dir", str(tmp_path / "cache"), "--no-progress"]) == 0
-    assert load_checkpoint(out / "best.pt").preprocess.roi is None
+    loaded = load_checkpoint(out / "best.pt")
+    assert loaded.preprocess.roi is None
+    # With a cell, the run's calibration also measured the height prior, at the chosen margin, and chose the
+    # best of its table (the smallest of equals).
+    from binseg.evaluation.calibrate import PRIOR_BIASES
+
+    record = loaded.meta["prior_calibration"]
+    table = {row["bias"]: row["point_mean_iou"] for row in record["table"]}
+    assert sorted(table) == sorted(PRIOR_BIASES) and record["margin"] == loaded.meta["decision_margin"]
+    best_value = max(v for v in table.values() if v == v)
+    assert loaded.meta["height_prior_bias"] == min(b for b, v in table.items() if v == best_value)
 
 
 def test_floor_input_frames_are_built_on_the_floor_segment_would_locate(tmp_path):

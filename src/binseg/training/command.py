@@ -51,7 +51,8 @@ def _run_train(args) -> int:
 
     loaded = load_checkpoint(best)
     calibration = loaded.meta.get("calibration")
-    margin = (f", decision margin {loaded.meta['decision_margin']:g} calibrated on {calibration['num_scans']} "
+    prior = f", height prior {loaded.meta['height_prior_bias']:g}" if "height_prior_bias" in loaded.meta else ""
+    margin = (f", decision margin {loaded.meta['decision_margin']:g}{prior} calibrated on {calibration['num_scans']} "
               "validation scans") if calibration else ""
     print(f"best {loaded.arch} checkpoint (val loss {loaded.meta.get('best_val_loss', float('nan')):.4f}, "
           f"epoch {loaded.meta.get('epoch')}{margin}) -> {best}")

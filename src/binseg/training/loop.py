@@ -238,18 +238,24 @@ def _export_run(trainer, saver, latest, out: Path, module, config: TrainConfig, 
 
 def _calibrate_best(best: Path, val_sources, config: TrainConfig) -> float:
     """best.pt with the decision margin `binseg calibrate` measures on this run's validation scans (each segmented
-    as `segment` would, with the run's --cell), so that a model fresh from `train` is ready to ship."""
-    from binseg.evaluation.calibrate import calibrate_margin, write_calibrated
+    as `segment` would, with the run's --cell), so that a model fresh from `train` is ready to ship; and, where
+    the model has a bin to work in (a --cell, or it localizes the bin), the height prior's bias at that margin,
+    as `binseg calibrate --height-priors` measures it."""
+    from binseg.evaluation.calibrate import calibrate_height_prior, calibrate_margin, write_calibrated
     from binseg.network.checkpoint import load_checkpoint
     from binseg.segment import Segmenter
 
     loaded = load_checkpoint(best)
     segmenter = Segmenter.from_loaded(loaded, num_threads=config.num_threads, cell=config.cell,
-                                      decision_margin=0.0, track_bin=False)
+                                      decision_margin=0.0, track_bin=False, height_prior=0.0)
     calibration = calibrate_margin(segmenter, val_sources, progress=config.progress)
-    write_calibrated(loaded, calibration, best)
-    log.info("best.pt calibrated on %d validation scans: decision margin %g", calibration.num_scans,
-             calibration.margin)
+    prior = None
+    if segmenter.cell is not None or segmenter.localize:
+        segmenter.decision_margin = calibration.margin
+        prior = calibrate_height_prior(segmenter, val_sources, progress=config.progress)
+    write_calibrated(loaded, calibration, best, prior)
+    log.info("best.pt calibrated on %d validation scans: decision margin %g, height prior %s", calibration.num_scans,
+             calibration.margin, "off" if prior is None else f"{prior.bias:g}")
     return calibration.margin
 
 
