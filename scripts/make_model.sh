@@ -271,7 +271,8 @@ if [[ $STEP == grow ]]; then
 fi
 
 # Shipped (session 2026-12-18 #11, docs/MODEL.md "Height prior"): stage 11's weights and margin (0.5), and the
-# bias the height prior adds to the workpiece logit (1.5), measured on the same validation scans.
+# height prior (1.5 logits added to the workpiece logit of cells more than 2 mm / 2 sigma above the floor), measured
+# on the same validation scans.
 if [[ $STEP == prior || $STEP == all ]]; then
   FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
   "$BINSEG" calibrate --model "$DATA/s11/run/last.pt" --data "${FRAME_DATA[@]}" --margins 0.5 --height-priors \

@@ -86,13 +86,13 @@ def rule_model(tmp_path_factory):
     return save_height_rule_checkpoint(tmp_path_factory.mktemp("rule") / "rule.pt")
 
 
-def _scene(low_is_workpiece=True):
-    """The floor (z = 0) with a 20 mm box and an 8 mm one; both workpiece (or the tall one only)."""
+def _scene(low_is_workpiece=True, low_height=0.008):
+    """The floor (z = 0) with a 20 mm box and a low one (8 mm); both workpiece (or the tall one only)."""
     cloud = box_scene(boxes=(TALL, LOW))
     x, y = cloud.points[:, 0], cloud.points[:, 1]
     on_low = (x >= LOW[0]) & (x <= LOW[1]) & (y >= LOW[2]) & (y <= LOW[3])
     points = cloud.points.copy()
-    points[on_low, 2] = 0.008
+    points[on_low, 2] = low_height
     labels = cloud.labels.copy() if low_is_workpiece else np.where(on_low, 0, cloud.labels).astype(np.uint8)
     return PointCloud(points, labels=labels), on_low
 
@@ -153,6 +153,9 @@ def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, 
                  "--no-progress"]) == 0
     meta = load_checkpoint(out).meta
     assert meta["decision_margin"] == margin and meta["height_prior_bias"] == expected
+    # Every threshold candidate (2, 3, 5 mm; a cell has no noise) lets the 8 mm box through: of equals, the
+    # highest is kept.
+    assert meta["height_prior_min_height"] == 0.005 and meta["height_prior_noise_sigmas"] == 4.0
     assert meta["prior_calibration"]["table"][0]["point_mean_iou"] < 1.0  # bias 0 misses the low box
     backends = ("torch", "onnx") if importlib.util.find_spec("onnxruntime") else ("torch",)
     for backend in backends:
@@ -181,4 +184,32 @@ def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, 
     assert "height_prior_bias" not in load_checkpoint(again).meta
     assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(tmp_path / "bad.pt"),
                  "--all-scans", "--height-priors", "-1", "--no-progress"]) == 2
+    assert not (tmp_path / "bad.pt").exists()
+
+
+def test_calibrate_lowers_the_height_threshold_for_a_4_mm_box(rule_model, tmp_path):
+    # A 4 mm box: the 5 mm threshold cannot tip it, 2 and 3 mm can, and of those equals 3 mm is kept.
+    cloud, on_low = _scene(low_height=0.004)
+    value = _values(cloud.points[:, 2])
+    low, tall = value[on_low][0], value[(cloud.labels == WORKPIECE) & ~on_low][0]
+    margin = 0.25 * np.floor(4 * (low + tall) / 2)
+    assert low < margin < tall
+    data = tmp_path / "data"
+    layout.write_dataset_info(data, {"source": "test"})
+    layout.write_scan(data, 0, Scan(name="boxes", points=cloud.points, labels=cloud.labels, meta={}))
+    cell = tmp_path / "cell.json"
+    cell.write_text(json.dumps(_cell(WHOLE_FLOOR).to_json()))
+    out = tmp_path / "prior.pt"
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
+                 "--cell", str(cell), "--margins", str(margin), "--height-priors", "0", "1", "2", "4", "8",
+                 "--no-progress"]) == 0
+    meta = load_checkpoint(out).meta
+    assert meta["height_prior_min_height"] == 0.003
+    assert meta["height_prior_bias"] == min(b for b in (1, 2, 4, 8) if low + b > margin)
+    rows = {(r["min_height"], r["bias"]): r["point_mean_iou"] for r in meta["prior_calibration"]["table"]}
+    assert rows[(0.005, 8.0)] < rows[(0.003, 8.0)] == pytest.approx(1.0)
+    assert np.array_equal(Segmenter.load(out, cell=cell)(cloud.points), cloud.labels)
+    # Bad candidates are refused before anything runs.
+    assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(tmp_path / "bad.pt"),
+                 "--all-scans", "--height-priors", "--prior-min-heights", "500", "--no-progress"]) == 2
     assert not (tmp_path / "bad.pt").exists()

@@ -518,14 +518,17 @@ def test_a_cell_makes_training_labels_background_outside_its_interior(toy_data, 
     loaded = load_checkpoint(out / "best.pt")
     assert loaded.preprocess.roi is None
     # With a cell, the run's calibration also measured the height prior, at the chosen margin, and chose the
-    # best of its table (the smallest of equals).
-    from binseg.evaluation.calibrate import PRIOR_BIASES
+    # best of its table (of equals: the smallest bias, then the highest thresholds).
+    from binseg.evaluation.calibrate import PRIOR_BIASES, PRIOR_MIN_HEIGHTS, PRIOR_NOISE_SIGMAS
 
     record = loaded.meta["prior_calibration"]
-    table = {row["bias"]: row["point_mean_iou"] for row in record["table"]}
-    assert sorted(table) == sorted(PRIOR_BIASES) and record["margin"] == loaded.meta["decision_margin"]
+    table = {(row["bias"], row["min_height"], row["noise_sigmas"]): row["point_mean_iou"] for row in record["table"]}
+    assert len(table) == len(PRIOR_BIASES) * len(PRIOR_MIN_HEIGHTS) * len(PRIOR_NOISE_SIGMAS)
+    assert record["margin"] == loaded.meta["decision_margin"]
     best_value = max(v for v in table.values() if v == v)
-    assert loaded.meta["height_prior_bias"] == min(b for b, v in table.items() if v == best_value)
+    chosen = max((key for key, v in table.items() if v == best_value), key=lambda k: (-k[0], k[1], k[2]))
+    assert (loaded.meta["height_prior_bias"], loaded.meta["height_prior_min_height"],
+            loaded.meta["height_prior_noise_sigmas"]) == chosen
 
 
 def test_floor_input_frames_are_built_on_the_floor_segment_would_locate(tmp_path):

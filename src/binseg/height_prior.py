@@ -9,23 +9,65 @@ prior adds a bias to the workpiece logit instead (pipeline.logits_to_frame_mask)
 network is unsure of and leaves those it is sure of. The bias is measured on validation scans
 (`binseg calibrate`, meta "height_prior_bias"), like the decision margin.
 
-height_prior_cells(region, grid, filled) -> (rows, cols) bool or None."""
+HeightPrior (bias, min_height, noise_sigmas: what a checkpoint carries); height_prior_cells(region, grid,
+filled) -> (rows, cols) bool or None."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from binseg._checks import InputError
 from binseg.types import Grid
 
-#: Metres above the floor a cell must stand, at least (the floor's own points lie within a few mm of it).
+#: Metres above the floor a cell must stand, at least (the floor's own points lie within a few mm of it), for
+#: a model calibrated before the threshold was (session 11's first calibration fixed it at the issue's 5 mm).
 MIN_HEIGHT = 0.005
 #: ... and at least this many times the scan's height noise (BinDetection.noise) on noisy sensors.
 NOISE_SIGMAS = 4.0
+#: Logits beyond this are no longer a vote: every prior cell would be workpiece.
+MAX_BIAS = 100.0
 
 
-def height_prior_cells(region, grid: Grid, filled: np.ndarray) -> np.ndarray | None:
+@dataclass(frozen=True)
+class HeightPrior:
+    """The prior's vote: `bias` logits added to the workpiece logit of the cells that stand more than
+    max(min_height, noise_sigmas x the scan's noise) above the located floor, below the rim, over the floor's
+    outline. bias 0: the cells are still found (calibration sweeps on them) but do not vote."""
+
+    bias: float = 0.0
+    min_height: float = MIN_HEIGHT
+    noise_sigmas: float = NOISE_SIGMAS
+
+    def __post_init__(self):
+        for name, value, high in (("bias", self.bias, MAX_BIAS), ("min_height", self.min_height, 0.1),
+                                  ("noise_sigmas", self.noise_sigmas, 20.0)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not (np.isfinite(value) and 0.0 <= value <= high):
+                raise InputError(f"height prior {name} must be a number in 0..{high:g}, got {value!r}; "
+                                 "calibrate the model again with `binseg calibrate --height-priors`")
+            object.__setattr__(self, name, float(value))
+
+    @classmethod
+    def from_meta(cls, meta: dict, bias: float | None = None) -> "HeightPrior":
+        """The prior a checkpoint's meta records (none: off); bias, if given, replaces its bias."""
+        return cls(bias=meta.get("height_prior_bias", 0.0) if bias is None else bias,
+                   min_height=meta.get("height_prior_min_height", MIN_HEIGHT),
+                   noise_sigmas=meta.get("height_prior_noise_sigmas", NOISE_SIGMAS))
+
+    def to_meta(self) -> dict:
+        return {"height_prior_bias": self.bias, "height_prior_min_height": self.min_height,
+                "height_prior_noise_sigmas": self.noise_sigmas}
+
+    def cells(self, region, grid: Grid, filled: np.ndarray) -> np.ndarray | None:
+        return height_prior_cells(region, grid, filled, min_height=self.min_height, noise_sigmas=self.noise_sigmas)
+
+
+def height_prior_cells(region, grid: Grid, filled: np.ndarray, *, min_height: float = MIN_HEIGHT,
+                       noise_sigmas: float = NOISE_SIGMAS) -> np.ndarray | None:
     """(rows, cols) bool: the grid cells whose centre lies over the region's visible floor outline (XY) and
-    whose filled height is more than max(MIN_HEIGHT, NOISE_SIGMAS x its noise) above its floor plane and
+    whose filled height is more than max(min_height, noise_sigmas x its noise) above its floor plane and
     below its rim. None when the region has no floor outline (None, or fewer than three vertices).
 
     region : a BinDetection or Cell (floor_polygon_xy, floor_plane, rim_z, floor_z; noise where known).
@@ -35,7 +77,7 @@ def height_prior_cells(region, grid: Grid, filled: np.ndarray) -> np.ndarray | N
     if polygon is None or len(polygon) < 3:
         return None
     filled = np.asarray(filled)
-    threshold = max(MIN_HEIGHT, NOISE_SIGMAS * float(getattr(region, "noise", 0.0) or 0.0))
+    threshold = max(min_height, noise_sigmas * float(getattr(region, "noise", 0.0) or 0.0))
     rim_height = float(region.rim_z) - float(region.floor_z)
     if not rim_height > threshold:  # a flat work surface (rim = floor): nothing stands inside a bin
         return np.zeros(filled.shape, bool)

@@ -18,7 +18,7 @@ from binseg._checks import InputError
 from binseg.config import PreprocessConfig
 from binseg.filling import fill_holes, remove_spikes
 from binseg.framing import encode_heights, fit_frame, frame_channels
-from binseg.height_prior import height_prior_cells
+from binseg.height_prior import HeightPrior
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
 from binseg.projection.edges import refine_edge_labels
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
@@ -171,10 +171,10 @@ def logits_to_frame_mask(logits: np.ndarray, margin: float = 0.0, *, bias: np.nd
     return logits[..., WORKPIECE, :, :] - logits[..., BACKGROUND, :, :] > margin
 
 
-def frame_height_prior(prepared: Preprocessed, region) -> np.ndarray | None:
+def frame_height_prior(prepared: Preprocessed, region, prior: HeightPrior = HeightPrior()) -> np.ndarray | None:
     """(s, s) bool frame of the height prior's cells (binseg.height_prior), False on padding; None without a
     region or where it has no floor outline."""
-    cells = height_prior_cells(region, prepared.depth_map.grid, prepared.filled)
+    cells = prior.cells(region, prepared.depth_map.grid, prepared.filled)
     return None if cells is None else prepared.framing.to_frame(cells, fill_value=False)
 
 
@@ -207,7 +207,8 @@ class Segmentation:
     prepared : the network input and the grid <-> point correspondence.
     num_missing : points without three finite coordinates. num_outside : finite points outside the grid
         (stray points beyond the cloud's robust extent, or outside the roi).
-    timings_ms : per-stage wall times (project, fill, frame, network, back_map).
+    timings_ms : per-stage wall times (project, fill, frame, network, prior (the height prior and the decision),
+        back_map).
     region : the bin interior the labels were limited to (a binseg.localization Cell or BinDetection), or None.
     view : what the grid covers: "whole view" (the robust extent of the points), "roi", "bin" (the region's
         roi), or the located bin's surroundings when the whole view did not fit the frame (binseg.segment).
@@ -239,7 +240,7 @@ class Segmentation:
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
                   config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None,
                   decision_margin: float = 0.0, refine_edges: bool = True,
-                  height_prior_bias: float = 0.0) -> Segmentation:
+                  height_prior: HeightPrior = HeightPrior()) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, C, s, s) float32 network inputs -> (B, 2, s, s) logits (a torch model through
@@ -253,8 +254,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     decision_margin : how much larger the workpiece logit must be (logits_to_frame_mask).
     refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells nearest
         them in height and place (projection.edges); False: every point its cell's label, as in the paper.
-    height_prior_bias : logits added to the workpiece logit of the region's height-prior cells
-        (binseg.height_prior; 0: the prior is computed, for calibration, but does not vote).
+    height_prior : its bias is added to the workpiece logit of the region's height-prior cells
+        (binseg.height_prior.HeightPrior; bias 0: the cells are found, for calibration, but do not vote).
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
@@ -269,8 +270,8 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     if logits.shape != (1, 2, rows, cols):
         raise InputError(f"the model must return logits of shape (1, 2, {rows}, {cols}), got {logits.shape}")
     middle = time.perf_counter()
-    frame_prior = frame_height_prior(prepared, region) if region is not None else None
-    bias = height_prior_bias * frame_prior if height_prior_bias and frame_prior is not None else None
+    frame_prior = frame_height_prior(prepared, region, height_prior) if region is not None else None
+    bias = height_prior.bias * frame_prior if height_prior.bias and frame_prior is not None else None
     frame_mask = logits_to_frame_mask(logits[0], decision_margin, bias=bias)
     decided = time.perf_counter()
     frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,

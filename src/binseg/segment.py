@@ -102,10 +102,10 @@ class Segmenter:
         self.decision_margin = _check_margin(
             info.get("decision_margin", info.get("meta", {}).get("decision_margin", 0.0))
             if decision_margin is None else decision_margin)
-        # None: the bias the model was calibrated with (meta "height_prior_bias", `binseg calibrate`), else 0.
-        self.height_prior = _check_prior_bias(
-            info.get("height_prior_bias", info.get("meta", {}).get("height_prior_bias", 0.0))
-            if height_prior is None else height_prior)
+        # None: the prior the model was calibrated with (meta "height_prior_*", `binseg calibrate`), else off.
+        from binseg.height_prior import HeightPrior
+
+        self.prior = HeightPrior.from_meta(info if "height_prior_bias" in info else info.get("meta", {}), height_prior)
         self.track_bin = bool(track_bin)
         self.refine_edges = bool(refine_edges)
         self._tracker, self._tracker_lock = BinTracker(), threading.Lock()
@@ -269,10 +269,20 @@ class Segmenter:
         return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
                        localization=localization)
 
+    @property
+    def height_prior(self) -> float:
+        """The height prior's bias in logits (0: off); self.prior holds its thresholds too."""
+        return self.prior.bias
+
+    @height_prior.setter
+    def height_prior(self, bias: float) -> None:
+        from dataclasses import replace as replaced
+
+        self.prior = replaced(self.prior, bias=bias)
+
     def _decision(self) -> dict:
         """segment_cloud's decision options, as this Segmenter was built with."""
-        return dict(decision_margin=self.decision_margin, refine_edges=self.refine_edges,
-                    height_prior_bias=self.height_prior)
+        return dict(decision_margin=self.decision_margin, refine_edges=self.refine_edges, height_prior=self.prior)
 
     def _locate(self, cloud: PointCloud, track: bool):
         """(the bin of this scan or None, "tracked" | "detected")."""
@@ -398,18 +408,6 @@ def _check_margin(margin) -> float:
     return float(margin)
 
 
-#: Height-prior biases beyond this many logits are no longer a vote: every prior cell would be workpiece.
-MAX_PRIOR_BIAS = 100.0
-
-
-def _check_prior_bias(bias) -> float:
-    if isinstance(bias, bool) or not isinstance(bias, (int, float, np.integer, np.floating)) \
-            or not (np.isfinite(bias) and 0.0 <= bias <= MAX_PRIOR_BIAS):
-        raise InputError(f"height prior bias must be a number of logits in 0..{MAX_PRIOR_BIAS:g}, got {bias!r}; "
-                         "calibrate the model again with `binseg calibrate --height-priors`")
-    return float(bias)
-
-
 def add_decision_arguments(parser) -> None:
     """--decision-margin (default: the model's calibrated margin) and --no-refine-edges, for segment and
     evaluate."""
@@ -503,7 +501,7 @@ def _segment_points(segmenter: Segmenter, points: np.ndarray, out: Path, start: 
     outputs = segmentation_outputs(points, result, input_name=input_name,
                                    model_info=dict(segmenter.info, decision_margin=segmenter.decision_margin,
                                                    refine_edges=segmenter.refine_edges,
-                                                   height_prior_bias=segmenter.height_prior),
+                                                   **segmenter.prior.to_meta()),
                                    timings_ms=timings)
     report = outputs.pop(SEGMENT_FILES["report"])
     write_outputs(out, outputs)

@@ -7,11 +7,12 @@ pixels, the network's even odds lie far on the workpiece side and argmax paints 
 the parts. The margin that maximizes the mean IoU of the labelled points on held-out scans undoes that
 shift; it is chosen on the training run's own validation scans, never on a test set.
 
-The height prior's bias (binseg.height_prior) is measured the same way, at the chosen margin.
+The height prior (binseg.height_prior: its bias and its height threshold) is measured the same way, at the
+chosen margin.
 
-calibrate_margin(segmenter, sources) -> Calibration; calibrate_height_prior(segmenter, sources, biases) ->
+calibrate_margin(segmenter, sources) -> Calibration; calibrate_height_prior(segmenter, sources) ->
 PriorCalibration; write_calibrated(loaded, calibration, out, prior=None) -> the checkpoint with meta
-"decision_margin" (and "height_prior_bias"), which Segmenter uses by default."""
+"decision_margin" (and "height_prior_*"), which Segmenter uses by default."""
 
 from __future__ import annotations
 
@@ -22,12 +23,16 @@ import numpy as np
 
 from binseg._checks import InputError
 from binseg.evaluation.metrics import confusion_matrix, iou_per_class, mean_iou, point_truth
+from binseg.height_prior import HeightPrior
 from binseg.types import WORKPIECE
 
 #: Margins tried, in logits (a margin m calls a pixel workpiece where its softmax probability > 1 / (1 + e^-m)).
 MARGINS = tuple(float(m) for m in np.round(np.arange(-1.0, 4.01, 0.25), 2))
 #: Height-prior biases tried by `binseg calibrate --height-priors` without values, in logits (0 = off).
 PRIOR_BIASES = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 100.0)
+#: ... and the prior's height thresholds: metres above the floor, and multiples of the scan's noise.
+PRIOR_MIN_HEIGHTS = (0.002, 0.003, 0.005)
+PRIOR_NOISE_SIGMAS = (2.0, 3.0, 4.0)
 
 
 @dataclass(frozen=True)
@@ -48,18 +53,24 @@ class Calibration:
 
 @dataclass(frozen=True)
 class PriorCalibration:
-    """bias : the height-prior bias with the highest point mean IoU at `margin` (the smallest of equals);
-    table : (bias, point mean IoU, workpiece IoU) for every bias tried."""
+    """prior : the height prior with the highest point mean IoU at `margin` (of equals: the smallest bias, then
+    the highest thresholds); table : (HeightPrior, point mean IoU, workpiece IoU) for every candidate."""
 
-    bias: float
+    prior: HeightPrior
     margin: float
-    table: tuple[tuple[float, float, float], ...]
+    table: tuple[tuple[HeightPrior, float, float], ...]
     num_scans: int
 
+    @property
+    def bias(self) -> float:
+        return self.prior.bias
+
     def to_json(self) -> dict:
-        return {"bias": self.bias, "margin": self.margin, "num_scans": self.num_scans, "objective": "point mean IoU",
-                "table": [{"bias": b, "point_mean_iou": round(miou, 5), "workpiece_iou": round(wp, 5)}
-                          for b, miou, wp in self.table]}
+        return {**self.prior.to_meta(), "margin": self.margin, "num_scans": self.num_scans,
+                "objective": "point mean IoU",
+                "table": [{"bias": p.bias, "min_height": p.min_height, "noise_sigmas": p.noise_sigmas,
+                           "point_mean_iou": round(miou, 5), "workpiece_iou": round(wp, 5)}
+                          for p, miou, wp in self.table]}
 
 
 def _difference(result, bias: float) -> np.ndarray:
@@ -110,37 +121,48 @@ def labels_at_margins(segmenter, cloud, margins):
                                           refine_edges=True)[2]
 
 
-def labels_at_priors(segmenter, cloud, biases):
-    """Yield the (N,) uint8 point labels `segment` gives the cloud at each height-prior bias, at the
+def labels_at_priors(segmenter, cloud, priors):
+    """Yield the (N,) uint8 point labels `segment` gives the cloud with each HeightPrior of `priors`, at the
     segmenter's margin and edge refinement, from one network run."""
-    from binseg.pipeline import frame_mask_to_region_labels
+    from binseg.pipeline import frame_height_prior, frame_mask_to_region_labels
 
     result = segmenter.segment(cloud, track=False)
-    for bias in biases:
-        frame_mask = _difference(result, float(bias)) > segmenter.decision_margin
-        yield frame_mask_to_region_labels(frame_mask, result.prepared, result.region, cloud.points,
-                                          refine_edges=segmenter.refine_edges)[2]
+    difference = _difference(result, 0.0)
+    cells = {}
+    for prior in priors:
+        key = (prior.min_height, prior.noise_sigmas)
+        if key not in cells:
+            cells[key] = None if result.region is None else frame_height_prior(result.prepared, result.region, prior)
+        frame_prior = cells[key]
+        biased = difference if frame_prior is None or not prior.bias else difference + np.float32(prior.bias) * frame_prior
+        yield frame_mask_to_region_labels(biased > segmenter.decision_margin, result.prepared, result.region,
+                                          cloud.points, refine_edges=segmenter.refine_edges)[2]
 
 
 def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = False) -> Calibration:
     """The margin (of `margins`) that maximizes the mean IoU of the labelled points over all `sources`
     (ScanSource list, binseg.training.dataset), pooled as benchmarks and evaluate pool them."""
     margins = sorted(set(float(m) for m in margins))
-    best, table = _sweep(sources, margins, lambda cloud: labels_at_margins(segmenter, cloud, margins), progress)
+    best, table = _sweep(sources, margins, lambda cloud: labels_at_margins(segmenter, cloud, margins), progress,
+                         preference=lambda margin: -margin)
     return Calibration(margin=best, table=table, num_scans=len(sources), scan_keys=tuple(s.key for s in sources))
 
 
-def calibrate_height_prior(segmenter, sources, biases=PRIOR_BIASES, *, progress: bool = False) -> PriorCalibration:
-    """The height-prior bias (of `biases`, logits >= 0) that maximizes the pooled point mean IoU over `sources`
-    at the segmenter's decision margin (calibrate that first, with the prior off)."""
-    biases = sorted(set(float(b) for b in biases))
-    best, table = _sweep(sources, biases, lambda cloud: labels_at_priors(segmenter, cloud, biases), progress)
-    return PriorCalibration(bias=best, margin=segmenter.decision_margin, table=table, num_scans=len(sources))
+def calibrate_height_prior(segmenter, sources, biases=PRIOR_BIASES, *, min_heights=PRIOR_MIN_HEIGHTS,
+                           noise_sigmas=PRIOR_NOISE_SIGMAS, progress: bool = False) -> PriorCalibration:
+    """The height prior (a bias of `biases`, logits >= 0, with a threshold of min_heights x noise_sigmas) that
+    maximizes the pooled point mean IoU over `sources` at the segmenter's decision margin (calibrate that
+    first, with the prior off)."""
+    priors = [HeightPrior(bias=b, min_height=m, noise_sigmas=g) for m in sorted(set(min_heights))
+              for g in sorted(set(noise_sigmas)) for b in sorted(set(biases))]
+    best, table = _sweep(sources, priors, lambda cloud: labels_at_priors(segmenter, cloud, priors), progress,
+                         preference=lambda p: (-p.bias, p.min_height, p.noise_sigmas))
+    return PriorCalibration(prior=best, margin=segmenter.decision_margin, table=table, num_scans=len(sources))
 
 
-def _sweep(sources, values, labels_at, progress: bool):
-    """(the value with the best pooled point mean IoU, the smallest of equals; table of (value, point mean
-    IoU, workpiece IoU)) for labels_at(cloud) yielding each value's labels in order."""
+def _sweep(sources, values, labels_at, progress: bool, preference):
+    """(the value with the best pooled point mean IoU, of equals the one `preference` ranks highest; table of
+    (value, point mean IoU, workpiece IoU)) for labels_at(cloud) yielding each value's labels in order."""
     from tqdm import tqdm
 
     if not sources:
@@ -154,11 +176,10 @@ def _sweep(sources, values, labels_at, progress: bool):
         truth = point_truth(cloud)
         for k, labels in enumerate(labels_at(cloud)):
             totals[k] += confusion_matrix(labels, truth)
-    table = tuple((float(value), mean_iou(total), float(iou_per_class(total)[WORKPIECE]))
-                  for value, total in zip(values, totals))
+    table = tuple((value, mean_iou(total), float(iou_per_class(total)[WORKPIECE])) for value, total in zip(values, totals))
     if not np.isfinite([row[1] for row in table]).any():
         raise InputError(f"the {len(sources)} calibration scans hold no labelled point; give labelled scans")
-    best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), -row[0]))  # best IoU, then smallest value
+    best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), preference(row[0])))
     return best[0], table
 
 
@@ -187,13 +208,13 @@ def validation_sources(loaded, data: list[Path]):
 
 def write_calibrated(loaded, calibration: Calibration, out: Path, prior: PriorCalibration | None = None) -> Path:
     """The checkpoint of `loaded` with meta "decision_margin" and the calibration record, written atomically;
-    with `prior`, also meta "height_prior_bias" and its record (without, the prior is off: a bias measured
+    with `prior`, also meta "height_prior_*" and its record (without, the prior is off: a prior measured
     at another margin does not carry over)."""
     from binseg.network.checkpoint import save_checkpoint
 
-    meta = {k: v for k, v in loaded.meta.items() if k not in ("height_prior_bias", "prior_calibration")}
+    meta = {k: v for k, v in loaded.meta.items() if not k.startswith("height_prior_") and k != "prior_calibration"}
     meta = dict(meta, decision_margin=calibration.margin, calibration=calibration.to_json())
     if prior is not None:
-        meta = dict(meta, height_prior_bias=prior.bias, prior_calibration=prior.to_json())
+        meta = dict(meta, **prior.prior.to_meta(), prior_calibration=prior.to_json())
     return save_checkpoint(Path(out), loaded.model, arch=loaded.arch, hyper=loaded.hyper,
                            preprocess=loaded.preprocess, meta=meta)

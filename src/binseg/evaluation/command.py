@@ -28,10 +28,12 @@ def _run_evaluate(args) -> int:
 
 
 def _run_calibrate(args) -> int:
-    from binseg.evaluation.calibrate import (MARGINS, PRIOR_BIASES, calibrate_height_prior, calibrate_margin,
-                                             validation_sources, write_calibrated)
+    from binseg.evaluation.calibrate import (MARGINS, PRIOR_BIASES, PRIOR_MIN_HEIGHTS, PRIOR_NOISE_SIGMAS,
+                                             calibrate_height_prior, calibrate_margin, validation_sources,
+                                             write_calibrated)
+    from binseg.height_prior import HeightPrior
     from binseg.network.checkpoint import load_checkpoint
-    from binseg.segment import MAX_PRIOR_BIAS, Segmenter
+    from binseg.segment import Segmenter
     from binseg.training.dataset import list_scan_sources
 
     if args.model.suffix.lower() == ".onnx":
@@ -48,8 +50,10 @@ def _run_calibrate(args) -> int:
         loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
             loaded.preprocess, max_pixel_size=grow_frame[0], max_frame_size=grow_frame[1]))
     biases = None if args.height_priors is None else tuple(args.height_priors) or PRIOR_BIASES
-    if biases is not None and not all(0.0 <= b <= MAX_PRIOR_BIAS for b in biases):
-        raise InputError(f"--height-priors must lie in 0..{MAX_PRIOR_BIAS:g} logits, got {list(biases)}")
+    min_heights = PRIOR_MIN_HEIGHTS if args.prior_min_heights is None else tuple(h / 1000 for h in args.prior_min_heights)
+    sigmas = PRIOR_NOISE_SIGMAS if args.prior_sigmas is None else tuple(args.prior_sigmas)
+    if biases is not None:  # every candidate checked before anything runs
+        [HeightPrior(b, m, g) for b in biases for m in min_heights for g in sigmas]
     sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
     segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
                                       decision_margin=0.0, height_prior=0.0)
@@ -60,10 +64,14 @@ def _run_calibrate(args) -> int:
     if biases is not None:
         # Measured at the chosen margin, which was measured with the prior off.
         segmenter.decision_margin = calibration.margin
-        prior = calibrate_height_prior(segmenter, sources, biases, progress=not args.no_progress)
-        _print_table("height prior", prior.table, prior.bias)
+        prior = calibrate_height_prior(segmenter, sources, biases, min_heights=min_heights, noise_sigmas=sigmas,
+                                       progress=not args.no_progress)
+        _print_table("height prior (bias, min height mm, noise sigmas)",
+                     [(f"{p.bias:g}, {1000 * p.min_height:g}, {p.noise_sigmas:g}", miou, wp) for p, miou, wp in prior.table],
+                     f"{prior.prior.bias:g}, {1000 * prior.prior.min_height:g}, {prior.prior.noise_sigmas:g}")
     path = write_calibrated(loaded, calibration, args.out, prior)
-    chosen = "off" if prior is None else f"{prior.bias:g}"
+    chosen = "off" if prior is None else (f"{prior.bias:g} above {1000 * prior.prior.min_height:g} mm / "
+                                          f"{prior.prior.noise_sigmas:g} sigma")
     print(f"{calibration.num_scans} scans: decision margin {calibration.margin:g}, height prior {chosen} -> {path}")
     return 0
 
@@ -72,7 +80,7 @@ def _print_table(name: str, table, chosen: float) -> None:
     print(f"| {name} | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
     for value, miou, workpiece in table:
         mark = " **chosen**" if value == chosen else ""
-        print(f"| {value:g} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
+        print(f"| {value if isinstance(value, str) else f'{value:g}'} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
 
 
 def register(subparsers) -> None:
@@ -120,6 +128,10 @@ def register(subparsers) -> None:
     parser.add_argument("--height-priors", type=float, nargs="*", default=None, metavar="LOGITS",
                         help="then measure the height prior's bias (binseg.height_prior) at the chosen margin among "
                              "these candidates (no value: 0, 0.5, 1, 1.5, 2, 3, 4, 6, 100; default: the prior is off)")
+    parser.add_argument("--prior-min-heights", type=float, nargs="+", default=None, metavar="MM",
+                        help="with --height-priors: candidate heights above the floor, mm (default 2 3 5)")
+    parser.add_argument("--prior-sigmas", type=float, nargs="+", default=None, metavar="SIGMAS",
+                        help="with --height-priors: candidate multiples of the scan's noise (default 2 3 4)")
     add_grow_frame_argument(parser)
     parser.add_argument("--num-threads", type=int, default=None, help="CPU threads of the network")
     parser.add_argument("--cell", type=Path, default=None, help="cell.json from `binseg cell`, as in segment")

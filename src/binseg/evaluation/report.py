@@ -91,7 +91,7 @@ def evaluate_model(model, data: list[Path], *, num_worst: int = 4, progress: boo
         "model": segmenter.info.get("path"), "arch": segmenter.info.get("arch"),
         "hyper": segmenter.info.get("hyper"), "backend": segmenter.backend, "preprocess": config.to_json(),
         "localize": segmenter.localize, "decision_margin": segmenter.decision_margin,
-        "height_prior_bias": segmenter.height_prior,
+        **segmenter.prior.to_meta(),
         "data": [str(d) for d in data], "num_scans": len(sources),
         **{key: pixel[key] for key in ("pixel_accuracy", "mean_pixel_accuracy", "class_accuracy", "iou", "mean_iou",
                                        "confusion")},

@@ -34,7 +34,9 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
     grid = result.prepared.depth_map.grid
     report = {
         "input": input_name,
-        "model": {k: model_info[k] for k in ("path", "arch", "decision_margin", "height_prior_bias", "refine_edges") if k in model_info},
+        "model": {k: model_info[k] for k in ("path", "arch", "decision_margin", "height_prior_bias",
+                                             "height_prior_min_height", "height_prior_noise_sigmas", "refine_edges")
+                  if k in model_info},
         "counts": {"points": int(flat_labels.size), "missing_points": result.num_missing,
                    "outside_grid_points": result.num_outside,
                    "workpiece_points": int(len(workpiece)), "background_points": int(len(background)),

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from binseg._checks import InputError, check_frame_size
+from binseg.height_prior import HeightPrior
 from binseg.io.atomic import atomic_write_bytes
 
 INPUT_NAME = "frames"
@@ -49,7 +50,7 @@ def export_onnx(loaded, path: Path, frame_size: int | None = None) -> Path:
                               "preprocess": loaded.preprocess.to_json(), "class_names": list(loaded.class_names),
                               "localize": bool(loaded.meta.get("localize", False)),
                               "decision_margin": float(loaded.meta.get("decision_margin", 0.0)),
-                              "height_prior_bias": float(loaded.meta.get("height_prior_bias", 0.0))})
+                              **HeightPrior.from_meta(loaded.meta).to_meta()})
     return atomic_write_bytes(path, proto.SerializeToString())
 
 
