@@ -13,6 +13,7 @@ import pytest
 from matplotlib.path import Path as PolygonPath
 
 from binseg.height_prior import MIN_HEIGHT, NOISE_SIGMAS, floor_outline_cells, height_prior_cells
+from binseg.localization.cell import Cell
 from binseg.types import WORKPIECE, Grid, PointCloud
 
 
@@ -61,6 +62,10 @@ def test_prior_cells_by_hand():
         expected = inside & (height > threshold) & (height < 0.15)
         assert np.array_equal(height_prior_cells(region, grid, filled), expected), noise
         assert 0 < expected.sum() < inside.sum()
+    # A measured cell carries its empty scans' noise, and the threshold follows it as a detection's does.
+    cell = Cell(kind="bin", floor_plane=plane, support_plane=None, inner_polygon_xy=polygon, floor_polygon_xy=polygon,
+                rim_z=1.05, floor_z=0.9, roi=(-0.2, 0.2, -0.15, 0.15), noise=0.004)
+    assert np.array_equal(height_prior_cells(cell, grid, filled), height_prior_cells(region, grid, filled))
     # A flat work surface (rim = floor) has no prior; a region without a floor outline has none to give.
     assert not height_prior_cells(SimpleNamespace(**{**vars(region), "rim_z": 0.9}), grid, filled).any()
     assert height_prior_cells(SimpleNamespace(**{**vars(region), "floor_polygon_xy": polygon[:2]}), grid, filled) is None
@@ -72,7 +77,6 @@ pytest.importorskip("torch")
 from binseg.cli import main  # noqa: E402
 from binseg.io import layout  # noqa: E402
 from binseg.io.layout import Scan  # noqa: E402
-from binseg.localization.cell import Cell  # noqa: E402
 from binseg.network.checkpoint import load_checkpoint  # noqa: E402
 from binseg.segment import Segmenter  # noqa: E402
 from height_rule import box_scene, save_height_rule_checkpoint  # noqa: E402

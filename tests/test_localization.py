@@ -105,11 +105,18 @@ def test_cell_round_trip_and_corrupt_files(tmp_path, tote_detection):
     back = read_cell(path)
     assert back.version == 1 and back.sources == ("empty.npy",) and back.num_points == 123
     assert np.allclose(back.floor_plane, cell.floor_plane) and back.rim_z == pytest.approx(cell.rim_z)
+    # The empty scans' noise travels with the cell (the height prior's threshold scales with it); a cell file
+    # from before it was recorded reads as 0.
+    assert cell.noise == tote_detection.noise and back.noise == pytest.approx(cell.noise)
     record = cell.to_json()
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({k: v for k, v in record.items() if k != "noise"}))
+    assert read_cell(old).noise == 0.0
     bad = {"not json": "{", "newer": {**record, "version": 99}, "kind": {**record, "kind": "box"},
            "plane": {**record, "floor_plane": [0, 0, 2, 0]}, "polygon": {**record, "inner_polygon_xy": [[0, 0], [1, 1]]},
            "clockwise": {**record, "inner_polygon_xy": record["inner_polygon_xy"][::-1]},
-           "roi": {**record, "roi": [1, 0, 0, 1]}, "rim": {**record, "rim_z": "high"}}
+           "roi": {**record, "roi": [1, 0, 0, 1]}, "rim": {**record, "rim_z": "high"},
+           "noise": {**record, "noise": -0.01}}
     for name, value in bad.items():
         target = tmp_path / f"{name}.json"
         target.write_text(value if isinstance(value, str) else json.dumps(value))

@@ -22,6 +22,8 @@ class Cell:
     """A measured bin interior (see BinDetection for the geometry fields), with its provenance.
 
     sources : the scan files it was measured from. num_points : points merged from them.
+    noise : the height noise of the empty-bin scans (BinDetection.noise), metres; the height prior's threshold
+        scales with it (binseg.height_prior). 0 for cell files written before it was recorded.
     """
 
     kind: str
@@ -36,6 +38,7 @@ class Cell:
     num_points: int = 0
     confidence: float = 0.0
     version: int = CELL_VERSION
+    noise: float = 0.0
 
     @classmethod
     def from_detection(cls, detection, *, sources=(), num_points: int = 0) -> "Cell":
@@ -43,7 +46,7 @@ class Cell:
                    inner_polygon_xy=detection.inner_polygon_xy, floor_polygon_xy=detection.floor_polygon_xy,
                    rim_z=detection.rim_z, floor_z=detection.floor_z, roi=detection.roi,
                    sources=tuple(str(s) for s in sources), num_points=int(num_points),
-                   confidence=float(detection.confidence))
+                   confidence=float(detection.confidence), noise=float(getattr(detection, "noise", 0.0)))
 
     def interior_mask(self, points: np.ndarray, *, tolerance: float = 0.005) -> np.ndarray:
         """(...) bool per point of a (..., 3) array: inside the interior and above the floor - tolerance."""
@@ -60,6 +63,7 @@ class Cell:
             "floor_polygon_xy": np.asarray(self.floor_polygon_xy, dtype=float).round(6).tolist(),
             "rim_z": float(self.rim_z), "floor_z": float(self.floor_z), "roi": [float(v) for v in self.roi],
             "sources": list(self.sources), "num_points": self.num_points, "confidence": float(self.confidence),
+            "noise": float(self.noise),
         }
 
     @classmethod
@@ -78,8 +82,11 @@ class Cell:
             raise InputError(f"{source}: sources must be a list of file names, got {sources!r}")
         num_points = _number(record, "num_points", source, integer=True, default=0)
         confidence = _number(record, "confidence", source, default=0.0)
+        noise = _number(record, "noise", source, default=0.0)
+        if not 0.0 <= noise < 1.0:
+            raise InputError(f"{source}: noise must be a number of metres in 0..1, got {noise!r}")
         return cls(**fields, sources=tuple(sources), num_points=int(num_points), confidence=float(confidence),
-                   version=version)
+                   version=version, noise=float(noise))
 
 
 def _number(record: dict, key: str, source: str, *, integer: bool = False, default=None) -> float:
