@@ -217,3 +217,79 @@ def test_calibrate_lowers_the_height_threshold_for_a_4_mm_box(rule_model, tmp_pa
     assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(tmp_path / "bad.pt"),
                  "--all-scans", "--height-priors", "--prior-min-heights", "500", "--no-progress"]) == 2
     assert not (tmp_path / "bad.pt").exists()
+
+
+def test_training_frames_carry_the_prior_moved_with_the_labels(tmp_path):
+    # A frame whose labels are its prior cells: after any augmentation and crop, the item's prior tensor must
+    # still be 1 exactly where the labels are workpiece.
+    from binseg.io.atomic import atomic_write_npz
+    from binseg.training.dataset import Augmentation, FrameDataset
+    from binseg.types import IGNORE
+
+    rng = np.random.default_rng(0)
+    prior = np.zeros((64, 64), bool)
+    prior[10:30, 5:20] = prior[40:60, 30:62] = True
+    is_grid = np.zeros((64, 64), bool)
+    is_grid[2:62, 0:60] = True
+    prior &= is_grid
+    labels = np.where(is_grid, prior.astype(np.uint8), IGNORE).astype(np.uint8)
+    frame = np.where(is_grid, rng.normal(0, 1, (64, 64)), 0).astype(np.float32)
+    path = atomic_write_npz(tmp_path / "f.npz", compress=False, frame=frame, labels=labels, is_grid=is_grid,
+                            padding_value=np.float32(0), pixel_size=np.float64(0.002), scale_m=np.float64(0.1),
+                            prior=prior)
+    for channels in (("height",), ("height", "slope")):
+        dataset = FrameDataset([path] * 6, augmentation=Augmentation(scale=0.2), crop_size=32, seed=3,
+                               input_channels=channels, with_prior=True)
+        for index in range(6):
+            x, y, p = dataset[index]
+            assert x.shape == (len(channels), 32, 32) and p.shape == (32, 32)
+            y, p = y.numpy(), p.numpy()
+            assert np.array_equal(p[y != IGNORE] == 1, y[y != IGNORE] == 1), (channels, index)
+        # The frames and labels are those of the same dataset without the prior (the draws do not depend on it).
+        plain = FrameDataset([path] * 6, augmentation=Augmentation(scale=0.2), crop_size=32, seed=3,
+                             input_channels=channels)
+        assert all(np.array_equal(plain[i][1].numpy(), dataset[i][1].numpy()) for i in range(6))
+
+
+def test_the_loss_sees_the_prior_vote():
+    import torch
+
+    from binseg.training.module import SegmentationModule
+
+    torch.manual_seed(0)
+    module = SegmentationModule(arch="unet", hyper={"base_channels": 2, "levels": 1}, learning_rate=1e-3,
+                                in_channels=1, prior_bias=1.5)
+    frames = torch.randn(2, 1, 32, 32)
+    labels = torch.randint(0, 2, (2, 32, 32))
+    prior = (torch.rand(2, 32, 32) > 0.5).float()
+    logits, _ = module._logits_and_targets(frames, labels, prior)
+    plain = module.model(frames)
+    assert torch.allclose(logits[:, WORKPIECE], plain[:, WORKPIECE] + 1.5 * prior)
+    assert torch.allclose(logits[:, 1 - WORKPIECE], plain[:, 1 - WORKPIECE])
+    assert torch.allclose(module._logits_and_targets(frames, labels)[0], plain)
+
+
+def test_bin_view_frames_hold_the_prior_segment_finds(tmp_path):
+    from binseg.io.layout import write_dataset_info, write_scan
+    from binseg.localization import locate_bin
+    from binseg.localization.scenes import make_tote_scene, random_tote_scene
+    from binseg.config import PreprocessConfig
+    from binseg.height_prior import HeightPrior
+    from binseg.pipeline import segment_cloud
+    from binseg.training.dataset import list_scan_sources, prepare_frame
+
+    points = make_tote_scene(random_tote_scene(3, num_parts=8))
+    write_dataset_info(tmp_path / "d", {"name": "tote"})
+    write_scan(tmp_path / "d", 0, Scan(points=points, labels=np.zeros(len(points), np.uint8), meta={}))
+    (source,) = list_scan_sources([tmp_path / "d"])
+    config = PreprocessConfig(frame_size=256, pixel_size=0.002, pixel_size_rule="auto", fill_kernel=3,
+                              height_input="floor")
+    prior = HeightPrior(bias=1.5, min_height=0.002, noise_sigmas=2.0)
+    with np.load(prepare_frame(source, config, tmp_path / "cache", view="bin", prior=prior)) as archive:
+        stored = archive["prior"]
+    located = locate_bin(points)
+    result = segment_cloud(PointCloud(points), lambda x: np.zeros((1, 2) + x.shape[2:], np.float32), config,
+                           region=located, height_prior=prior)
+    assert stored.any() and np.array_equal(stored, result.frame_prior)
+    with pytest.raises(Exception, match="needs the bin view"):
+        prepare_frame(source, config, tmp_path / "cache", view="whole", prior=prior)

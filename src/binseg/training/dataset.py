@@ -141,7 +141,7 @@ def default_cache_dir() -> Path:
 VIEWS = ("bin", "whole")
 
 
-def cache_key(source: ScanSource, config: PreprocessConfig, view: str = "whole") -> str:
+def cache_key(source: ScanSource, config: PreprocessConfig, view: str = "whole", prior=None) -> str:
     # The cached frame is the height channel; the slope is computed per sample after augmentation, so both
     # arms of a with/without-slope comparison share one cache.
     preprocess = config.to_json()
@@ -155,6 +155,8 @@ def cache_key(source: ScanSource, config: PreprocessConfig, view: str = "whole")
         from binseg.localization.bin import DETECTION_VERSION
 
         record["detection"] = DETECTION_VERSION
+    if prior is not None:  # the frame then carries the prior's cells (bias aside: it is not in the frame)
+        record["prior"] = [prior.min_height, prior.noise_sigmas]
     return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:32]
 
 
@@ -163,15 +165,21 @@ def uses_detection(config: PreprocessConfig, view: str) -> bool:
     return view == "bin" or config.height_input == "floor"
 
 
-def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path, *, view: str = "whole") -> Path:
+def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path, *, view: str = "whole",
+                  prior=None) -> Path:
     """The cached npz (frame (s, s) float32, labels (s, s) uint8, is_grid (s, s) bool, padding_value () float32:
     the frame's value on padding; pixel_size and scale_m () float64: the grid's metres per pixel and the frame's
-    metres per unit, which the slope channel needs) of one scan, framed as view says (VIEWS)."""
+    metres per unit, which the slope channel needs) of one scan, framed as view says (VIEWS). With prior (a
+    binseg.height_prior.HeightPrior, view "bin"), also prior (s, s) bool: its cells in the frame, as segment
+    finds them (none where no bin was located)."""
     if view not in VIEWS:
         raise InputError(f"training view must be one of {', '.join(VIEWS)}, got {view!r}")
-    path = Path(cache_dir) / f"{cache_key(source, config, view)}.npz"
+    if prior is not None and view != "bin":
+        raise InputError("training with the height prior's vote needs the bin view (--view bin): the prior lives "
+                         "inside the located bin")
+    path = Path(cache_dir) / f"{cache_key(source, config, view, prior)}.npz"
     if path.is_file():
-        validity = _frame_file_validity(path, config.frame_size)
+        validity = _frame_file_validity(path, config.frame_size, with_prior=prior is not None)
         if validity == "valid" or (validity == "without scales" and config.input_channels == ("height",)):
             return path
         if validity == "without scales":
@@ -192,10 +200,16 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path,
         prepared = _preprocess_whole_view(scan, config, None if detection is None else detection.floor_plane)
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
+    extra = {}
+    if prior is not None:
+        from binseg.pipeline import frame_height_prior
+
+        cells = frame_height_prior(prepared, detection, prior) if detection is not None and view == "bin" else None
+        extra["prior"] = np.zeros(prepared.is_grid.shape, bool) if cells is None else cells
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
                      is_grid=prepared.is_grid, padding_value=np.float32(prepared.padding_value),
                      pixel_size=np.float64(prepared.depth_map.grid.pixel_size),
-                     scale_m=np.float64(prepared.height_reference["scale_m"]))
+                     scale_m=np.float64(prepared.height_reference["scale_m"]), **extra)
     return path
 
 
@@ -249,7 +263,7 @@ _FRAME_ARRAYS = {"frame": np.float32, "labels": np.uint8, "is_grid": np.bool_, "
 _SCALES = {"pixel_size": np.float64, "scale_m": np.float64}
 
 
-def _frame_file_validity(path: Path, frame_size: int) -> str:
+def _frame_file_validity(path: Path, frame_size: int, *, with_prior: bool = False) -> str:
     """"valid", "without scales" (whole, but written before _SCALES were stored) or "damaged": whether a cache
     entry holds whole frame / labels / is_grid arrays of the configured frame size (it is read fully, so the
     zip's CRC checks every byte)."""
@@ -259,21 +273,23 @@ def _frame_file_validity(path: Path, frame_size: int) -> str:
         arrays = read_npz(path)
     except DamagedFileError:
         return "damaged"
-    for expected, validity in (({**_FRAME_ARRAYS, **_SCALES}, "valid"), (_FRAME_ARRAYS, "without scales")):
+    prior = {"prior": np.bool_} if with_prior else {}
+    for expected, validity in (({**_FRAME_ARRAYS, **_SCALES, **prior}, "valid"), ({**_FRAME_ARRAYS, **prior}, "without scales")):
         if set(arrays) == set(expected) and all(
-                arrays[name].shape == ((frame_size, frame_size) if name in ("frame", "labels", "is_grid") else ())
+                arrays[name].shape == ((frame_size, frame_size) if name in ("frame", "labels", "is_grid", "prior") else ())
                 and arrays[name].dtype == dtype for name, dtype in expected.items()):
             return validity
     return "damaged"
 
 
 def prepare_frames(sources: list[ScanSource], config: PreprocessConfig, cache_dir: Path | None = None, *,
-                   progress: bool = True, description: str = "frames", view: str = "whole") -> list[Path]:
-    """Cached frames of all sources (computed once, with a progress bar), framed as view says (VIEWS)."""
+                   progress: bool = True, description: str = "frames", view: str = "whole", prior=None) -> list[Path]:
+    """Cached frames of all sources (computed once, with a progress bar), framed as view says (VIEWS); with
+    prior, each holds its cells too (prepare_frame)."""
     from tqdm import tqdm
 
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    return [prepare_frame(source, config, cache_dir, view=view)
+    return [prepare_frame(source, config, cache_dir, view=view, prior=prior)
             for source in tqdm(sources, desc=f"preprocessing {description}", unit="scan", disable=not progress)]
 
 
@@ -314,17 +330,20 @@ def augment_frame(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rn
 
 def augment_frame_and_grid(frame: np.ndarray, labels: np.ndarray, is_grid: np.ndarray, rng: np.random.Generator,
                            augmentation: Augmentation, *, padding_value: float = 0.0,
-                           padding_label: int = IGNORE) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                           padding_label: int = IGNORE, extra: np.ndarray | None = None):
     """augment_frame (the same draws, the same frame and labels), the slope channel's (s, s) bool mask: the
     grid pixels moved as the frame was, less those a rotation or scaling interpolated from padding too (the slope
-    would call that blend a wall), and the zoom drawn: an augmented pixel spans pixel_size / zoom metres."""
+    would call that blend a wall), and the zoom drawn: an augmented pixel spans pixel_size / zoom metres. With
+    extra ((s, s) bool, e.g. the height prior's cells), it is moved as the labels are and returned fifth."""
     return _augment(frame, labels, is_grid, rng, augmentation, padding_value=padding_value,
-                    padding_label=padding_label, with_slope_mask=True)
+                    padding_label=padding_label, with_slope_mask=True, extra=extra)
 
 
-def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, padding_label, with_slope_mask):
+def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, padding_label, with_slope_mask,
+             extra=None):
     """augment_frame's work; the slope mask (None unless asked: it costs one more warp) comes third, the zoom
-    fourth."""
+    fourth, and `extra` moved as the labels are (False where padding came in) fifth when given. The random draws
+    do not depend on `extra`."""
     size = frame.shape[0]
     frame = frame.copy()
     if augmentation.dropout > 0:
@@ -350,6 +369,9 @@ def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, paddin
                                 borderValue=0) if with_slope_mask else None
         is_grid = cv2.warpAffine(is_grid.astype(np.uint8), matrix, (size, size), flags=cv2.INTER_NEAREST,
                                  borderValue=0).astype(bool)
+        if extra is not None:
+            extra = cv2.warpAffine(extra.astype(np.uint8), matrix, (size, size), flags=cv2.INTER_NEAREST,
+                                   borderValue=0).astype(bool) & is_grid
         frame = np.where(is_grid, frame, np.float32(padding_value)).astype(np.float32)
         labels = np.where(is_grid, labels, padding_label).astype(np.uint8)
         if with_slope_mask:
@@ -357,22 +379,29 @@ def _augment(frame, labels, is_grid, rng, augmentation, *, padding_value, paddin
     if augmentation.flip:
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[:, ::-1], labels[:, ::-1], is_grid[:, ::-1]
+            extra = None if extra is None else extra[:, ::-1]
         if rng.random() < 0.5:
             frame, labels, is_grid = frame[::-1], labels[::-1], is_grid[::-1]
+            extra = None if extra is None else extra[::-1]
     slope_mask = np.ascontiguousarray(is_grid) if with_slope_mask else None
+    if extra is not None:
+        return (np.ascontiguousarray(frame), np.ascontiguousarray(labels), slope_mask, float(scale),
+                np.ascontiguousarray(extra))
     return np.ascontiguousarray(frame), np.ascontiguousarray(labels), slope_mask, float(scale)
 
 
 def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.random.Generator,
-                tries: int = 4) -> tuple[np.ndarray, np.ndarray]:
+                tries: int = 4, extra: np.ndarray | None = None):
     """A crop_size x crop_size window of a (s, s) or (C, s, s) frame and its (s, s) labels, redrawn (a few times)
-    while it holds no labelled pixel."""
+    while it holds no labelled pixel; with extra ((s, s)), its window comes third."""
     size = labels.shape[0]
     for _ in range(tries):
         row, col = rng.integers(0, size - crop_size + 1, size=2)
         window = labels[row:row + crop_size, col:col + crop_size]
         if (window != IGNORE).any():
             break
+    if extra is not None:
+        return frame[..., row:row + crop_size, col:col + crop_size], window, extra[row:row + crop_size, col:col + crop_size]
     return frame[..., row:row + crop_size, col:col + crop_size], window
 
 
@@ -383,11 +412,13 @@ class FrameDataset:
     padding_label : the label of the padding: IGNORE (left out of the loss) or BACKGROUND (the paper).
     input_channels : PreprocessConfig.input_channels; the slope is computed from the augmented heights (a
         tilt or gain changes it as it would change a real scan's) with the scan's own pixel size.
+    with_prior : the frames hold the height prior's cells (prepare_frame(prior=)); items then carry a third
+        tensor, (c, c) float32, 1 on those cells, moved with the labels.
     """
 
     def __init__(self, paths: list[Path], *, augmentation: Augmentation = NO_AUGMENTATION,
                  crop_size: int | None = None, seed: int = 0, padding_label: int = IGNORE,
-                 input_channels: tuple[str, ...] = ("height",)):
+                 input_channels: tuple[str, ...] = ("height",), with_prior: bool = False):
         from binseg.framing import check_input_channels
 
         self.input_channels = check_input_channels(input_channels)
@@ -396,6 +427,7 @@ class FrameDataset:
         self.crop_size = crop_size
         self.seed = seed
         self.padding_label = padding_label
+        self.with_prior = bool(with_prior)
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -409,16 +441,18 @@ class FrameDataset:
         with_slope = self.input_channels != ("height",)
         with np.load(self.paths[index]) as archive:
             frame, labels, is_grid = archive["frame"], archive["labels"], archive["is_grid"]
+            prior = archive["prior"] if self.with_prior else None
             padding_value = float(archive["padding_value"])
             scales = {"pixel_size": float(archive["pixel_size"]), "metres_per_unit": float(archive["scale_m"])} \
                 if with_slope else {"pixel_size": 1.0, "metres_per_unit": 1.0}
         rng = np.random.default_rng((self.seed, self.epoch, index))
         if self.padding_label != IGNORE:
             labels = np.where(is_grid, labels, self.padding_label).astype(np.uint8)
-        if self.augmentation != NO_AUGMENTATION and with_slope:
-            frame, labels, is_grid, zoom = augment_frame_and_grid(frame, labels, is_grid, rng, self.augmentation,
-                                                                  padding_value=padding_value,
-                                                                  padding_label=self.padding_label)
+        if self.augmentation != NO_AUGMENTATION and (with_slope or prior is not None):
+            frame, labels, is_grid, zoom, *moved = augment_frame_and_grid(
+                frame, labels, is_grid, rng, self.augmentation, padding_value=padding_value,
+                padding_label=self.padding_label, extra=prior)
+            prior = moved[0] if moved else None
             # A zoomed frame's pixels span less ground: the slope must be taken over the metres they now span.
             scales["pixel_size"] /= zoom
         elif self.augmentation != NO_AUGMENTATION:
@@ -426,9 +460,13 @@ class FrameDataset:
                                           padding_label=self.padding_label)
         channels = frame_channels(frame, is_grid, self.input_channels, **scales)
         if self.crop_size and self.crop_size < frame.shape[0]:
-            channels, labels = random_crop(channels, labels, self.crop_size, rng)
-        return (torch.from_numpy(np.ascontiguousarray(channels)),
+            channels, labels, *cropped = random_crop(channels, labels, self.crop_size, rng, extra=prior)
+            prior = cropped[0] if cropped else None
+        item = (torch.from_numpy(np.ascontiguousarray(channels)),
                 torch.from_numpy(np.ascontiguousarray(labels).astype(np.int64)))
+        if prior is None:
+            return item
+        return item + (torch.from_numpy(np.ascontiguousarray(prior).astype(np.float32)),)
 
 
 def summarize_sources(sources: list[ScanSource]) -> dict:

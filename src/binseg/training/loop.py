@@ -67,15 +67,18 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
     elif config.context and config.view == "whole":
         train_sources = frames.vary_context(train_sources, seed=config.seed)
     view = "whole" if config.cell is not None else config.view  # a cell fixes the frame and the interior itself
+    prior = _training_prior(config, view)
     train_paths = frames.prepare_frames(train_sources, frame_preprocess, config.cache_dir, progress=config.progress,
-                                        description="training scans", view=view)
+                                        description="training scans", view=view, prior=prior)
     val_paths = frames.prepare_frames(val_sources, frame_preprocess, config.cache_dir, progress=config.progress,
-                                      description="validation scans", view=view)
+                                      description="validation scans", view=view, prior=prior)
     padding_label = padding_label_of(config)
     channels = preprocess.input_channels
     train_set = frames.FrameDataset(train_paths, augmentation=augmentation_of(config), crop_size=config.crop_size,
-                                    seed=config.seed, padding_label=padding_label, input_channels=channels)
-    val_set = frames.FrameDataset(val_paths, padding_label=padding_label, input_channels=channels)
+                                    seed=config.seed, padding_label=padding_label, input_channels=channels,
+                                    with_prior=prior is not None)
+    val_set = frames.FrameDataset(val_paths, padding_label=padding_label, input_channels=channels,
+                                  with_prior=prior is not None)
     # Workers are re-forked each epoch (not persistent) so they see the dataset's new epoch: fresh augmentation.
     loader_options = dict(num_workers=config.num_workers, persistent_workers=False)
     train_loader = torch.utils.data.DataLoader(train_set, batch_size=config.batch_size, shuffle=True,
@@ -86,7 +89,7 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
     hyper = resolve_hyper(config.arch, **config.hyper)
     module = SegmentationModule(arch=config.arch, hyper=hyper, learning_rate=config.learning_rate,
                                 loss=config.loss, patch_pixels=config.patch_pixels, scheduler=config.scheduler,
-                                in_channels=len(channels))
+                                in_channels=len(channels), prior_bias=0.0 if prior is None else prior.bias)
     if config.recipe == "paper" and config.arch == "fcn8s" and config.pretrained_backbone is None \
             and config.init_from is None:
         log.warning("recipe paper without --pretrained-backbone: the VGG16 encoder starts from random weights, "
@@ -149,6 +152,23 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
                            val_sources, started, inherited_meta)
     finally:
         trainer.strategy.barrier("binseg-export")
+
+
+def _training_prior(config: TrainConfig, view: str):
+    """The --init-from model's height prior (binseg.height_prior.HeightPrior) for --prior-in-loss, else None."""
+    if not config.prior_in_loss:
+        return None
+    from binseg.height_prior import HeightPrior
+    from binseg.network.checkpoint import load_checkpoint
+
+    if view != "bin" or config.init_from is None:
+        raise InputError("--prior-in-loss needs --view bin (no --cell) and an --init-from model calibrated with a "
+                         "height prior (`binseg calibrate --height-priors`)")
+    prior = HeightPrior.from_meta(load_checkpoint(Path(config.init_from)).meta)
+    if not prior.bias:
+        raise InputError(f"--prior-in-loss: --init-from {config.init_from} has no height prior; calibrate it with "
+                         "`binseg calibrate --height-priors` first")
+    return prior
 
 
 def _start_state(start, channels: tuple[str, ...], init_from: Path) -> dict:

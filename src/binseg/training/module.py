@@ -13,31 +13,41 @@ from binseg.evaluation.metrics import mean_iou, pixel_accuracy
 from binseg.network.build import create_model
 from binseg.network.pcnn import extract_patches
 from binseg.training.losses import get_loss
-from binseg.types import IGNORE
+from binseg.types import IGNORE, WORKPIECE
 
 
 class SegmentationModule(L.LightningModule):
     """arch/hyper : the network (see binseg.network.build). learning_rate : Adam's step size.
     loss : a key of binseg.training.losses.LOSSES. patch_pixels : pixels drawn per batch for patch-wise models.
     scheduler : "plateau" (halve the step when the validation loss stalls) or "none" (a fixed step, the paper).
-    in_channels : C, the input channels of the frames (len(PreprocessConfig.input_channels))."""
+    in_channels : C, the input channels of the frames (len(PreprocessConfig.input_channels)).
+    prior_bias : with batches of ((B, C, s, s) frames, labels, (B, s, s) height-prior cells), the loss sees the
+        logits with this many logits added to the workpiece logit of the prior's cells, as segment decides
+        (binseg.height_prior): the network is trained to complement the prior's vote, not to repeat it."""
 
     def __init__(self, *, arch: str, hyper: dict, learning_rate: float, loss: str = "class_mean",
-                 patch_pixels: int = 1024, scheduler: str = "plateau", in_channels: int = 1):
+                 patch_pixels: int = 1024, scheduler: str = "plateau", in_channels: int = 1, prior_bias: float = 0.0):
         super().__init__()
         self.save_hyperparameters()
         self.model = create_model(arch, in_channels=in_channels, **hyper)
         self.loss_fn = get_loss(loss)
         self.learning_rate = learning_rate
         self.patch_pixels = patch_pixels
+        self.prior_bias = float(prior_bias)
         if scheduler not in ("plateau", "none"):
             raise InputError(f"scheduler must be plateau or none, got {scheduler!r}")
         self.scheduler = scheduler
         self.register_buffer("val_confusion", torch.zeros(2, 2, dtype=torch.long), persistent=False)
 
-    def _logits_and_targets(self, frames: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _logits_and_targets(self, frames: torch.Tensor, labels: torch.Tensor,
+                            prior: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if not getattr(self.model, "is_patchwise", False):
-            return self.model(frames), labels
+            logits = self.model(frames)
+            if prior is not None and self.prior_bias:
+                vote = torch.zeros_like(logits)
+                vote[:, WORKPIECE] = self.prior_bias * prior
+                logits = logits + vote
+            return logits, labels
         batch_index, rows, cols = torch.nonzero(labels != IGNORE, as_tuple=True)
         if len(rows) > self.patch_pixels:
             chosen = torch.randperm(len(rows), device=rows.device)[: self.patch_pixels]

@@ -108,6 +108,10 @@ class TrainConfig:
     cell: Path | None = _option(None, "data", "cell.json from `binseg cell`: train on its roi, with every point "
                                 "outside its bin interior background (as `segment --cell` labels it; segment "
                                 "with the same --cell)", type=Path)
+    prior_in_loss: bool = _option(False, "data", "train with the height prior's vote in place: the loss sees the "
+                                  "logits after the --init-from model's calibrated prior is added (binseg.height_prior; "
+                                  "view bin only), so the network learns what the prior leaves to it",
+                                  action="store_true")
     padding_label: str = _option("ignore", "data", "the frame padding's label in the loss: ignore (left out) "
                                  "or background, as in the paper", show_default=True, choices=("ignore", "background"))
     calibrate: bool = _option(True, "run", "keep best.pt's decision margin at 0 (argmax) instead of calibrating it on "
