@@ -138,19 +138,26 @@ def test_the_bias_tips_cells_over_the_floor_by_the_margin(rule_model):
         Segmenter.load(rule_model, height_prior=-1.0)
 
 
-def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, tmp_path):
-    cloud, on_low = _scene()
+def _calibration_case(tmp_path, low_height):
+    """(cloud, the low box's value, a candidate margin between the boxes' values, dataset, cell.json) for
+    `binseg calibrate`: the two-box scene, both boxes workpiece, the whole floor under the outline."""
+    cloud, on_low = _scene(low_height=low_height)
     value = _values(cloud.points[:, 2])
     low, tall = value[on_low][0], value[(cloud.labels == WORKPIECE) & ~on_low][0]
-    margin = 0.25 * np.floor(4 * (low + tall) / 2)  # a candidate margin between the boxes' values
+    margin = 0.25 * np.floor(4 * (low + tall) / 2)
     assert low < margin < tall
-    biases = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
-    expected = min(b for b in biases if low + b > margin)
     data = tmp_path / "data"
     layout.write_dataset_info(data, {"source": "test"})
     layout.write_scan(data, 0, Scan(name="boxes", points=cloud.points, labels=cloud.labels, meta={}))
     cell = tmp_path / "cell.json"
     cell.write_text(json.dumps(_cell(WHOLE_FLOOR).to_json()))
+    return cloud, value, low, margin, data, cell
+
+
+def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, tmp_path):
+    cloud, value, low, margin, data, cell = _calibration_case(tmp_path, 0.008)
+    biases = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)
+    expected = min(b for b in biases if low + b > margin)
     out = tmp_path / "prior.pt"
     assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
                  "--cell", str(cell), "--margins", str(margin), "--height-priors", *map(str, biases),
@@ -193,16 +200,7 @@ def test_calibrate_measures_the_smallest_bias_that_tips_the_low_box(rule_model, 
 
 def test_calibrate_lowers_the_height_threshold_for_a_4_mm_box(rule_model, tmp_path):
     # A 4 mm box: the 5 mm threshold cannot tip it, 2 and 3 mm can, and of those equals 3 mm is kept.
-    cloud, on_low = _scene(low_height=0.004)
-    value = _values(cloud.points[:, 2])
-    low, tall = value[on_low][0], value[(cloud.labels == WORKPIECE) & ~on_low][0]
-    margin = 0.25 * np.floor(4 * (low + tall) / 2)
-    assert low < margin < tall
-    data = tmp_path / "data"
-    layout.write_dataset_info(data, {"source": "test"})
-    layout.write_scan(data, 0, Scan(name="boxes", points=cloud.points, labels=cloud.labels, meta={}))
-    cell = tmp_path / "cell.json"
-    cell.write_text(json.dumps(_cell(WHOLE_FLOOR).to_json()))
+    cloud, value, low, margin, data, cell = _calibration_case(tmp_path, 0.004)
     out = tmp_path / "prior.pt"
     assert main(["calibrate", "--model", str(rule_model), "--data", str(data), "--out", str(out), "--all-scans",
                  "--cell", str(cell), "--margins", str(margin), "--height-priors", "0", "1", "2", "4", "8",
