@@ -68,7 +68,8 @@ def test_prior_cells_by_hand():
     assert np.array_equal(height_prior_cells(cell, grid, filled), height_prior_cells(region, grid, filled))
     # A flat work surface (rim = floor) has no prior; a region without a floor outline has none to give.
     assert not height_prior_cells(SimpleNamespace(**{**vars(region), "rim_z": 0.9}), grid, filled).any()
-    assert height_prior_cells(SimpleNamespace(**{**vars(region), "floor_polygon_xy": polygon[:2]}), grid, filled) is None
+    too_few = SimpleNamespace(**{**vars(region), "floor_polygon_xy": polygon[:2]})
+    assert height_prior_cells(too_few, grid, filled) is None
     assert height_prior_cells(None, grid, filled) is None
 
 

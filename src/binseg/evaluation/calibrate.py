@@ -134,7 +134,9 @@ def labels_at_priors(segmenter, cloud, priors):
         if key not in cells:
             cells[key] = None if result.region is None else frame_height_prior(result.prepared, result.region, prior)
         frame_prior = cells[key]
-        biased = difference if frame_prior is None or not prior.bias else difference + np.float32(prior.bias) * frame_prior
+        biased = difference
+        if frame_prior is not None and prior.bias:
+            biased = difference + np.float32(prior.bias) * frame_prior
         yield frame_mask_to_region_labels(biased > segmenter.decision_margin, result.prepared, result.region,
                                           cloud.points, refine_edges=segmenter.refine_edges)[2]
 
@@ -176,7 +178,8 @@ def _sweep(sources, values, labels_at, progress: bool, preference):
         truth = point_truth(cloud)
         for k, labels in enumerate(labels_at(cloud)):
             totals[k] += confusion_matrix(labels, truth)
-    table = tuple((value, mean_iou(total), float(iou_per_class(total)[WORKPIECE])) for value, total in zip(values, totals))
+    table = tuple((value, mean_iou(total), float(iou_per_class(total)[WORKPIECE]))
+                  for value, total in zip(values, totals))
     if not np.isfinite([row[1] for row in table]).any():
         raise InputError(f"the {len(sources)} calibration scans hold no labelled point; give labelled scans")
     best = max(table, key=lambda row: (np.nan_to_num(row[1], nan=-1.0), preference(row[0])))

@@ -50,7 +50,8 @@ def _run_calibrate(args) -> int:
         loaded = dataclasses.replace(loaded, preprocess=dataclasses.replace(
             loaded.preprocess, max_pixel_size=grow_frame[0], max_frame_size=grow_frame[1]))
     biases = None if args.height_priors is None else tuple(args.height_priors) or PRIOR_BIASES
-    min_heights = PRIOR_MIN_HEIGHTS if args.prior_min_heights is None else tuple(h / 1000 for h in args.prior_min_heights)
+    min_heights = (PRIOR_MIN_HEIGHTS if args.prior_min_heights is None
+                   else tuple(h / 1000 for h in args.prior_min_heights))
     sigmas = PRIOR_NOISE_SIGMAS if args.prior_sigmas is None else tuple(args.prior_sigmas)
     if biases is not None:  # every candidate checked before anything runs
         [HeightPrior(b, m, g) for b in biases for m in min_heights for g in sigmas]
@@ -67,8 +68,7 @@ def _run_calibrate(args) -> int:
         prior = calibrate_height_prior(segmenter, sources, biases, min_heights=min_heights, noise_sigmas=sigmas,
                                        progress=not args.no_progress)
         _print_table("height prior (bias, min height mm, noise sigmas)",
-                     [(f"{p.bias:g}, {1000 * p.min_height:g}, {p.noise_sigmas:g}", miou, wp) for p, miou, wp in prior.table],
-                     f"{prior.prior.bias:g}, {1000 * prior.prior.min_height:g}, {prior.prior.noise_sigmas:g}")
+                     [(_prior_name(p), miou, wp) for p, miou, wp in prior.table], _prior_name(prior.prior))
     path = write_calibrated(loaded, calibration, args.out, prior)
     chosen = "off" if prior is None else (f"{prior.bias:g} above {1000 * prior.prior.min_height:g} mm / "
                                           f"{prior.prior.noise_sigmas:g} sigma")
@@ -76,11 +76,16 @@ def _run_calibrate(args) -> int:
     return 0
 
 
-def _print_table(name: str, table, chosen: float) -> None:
+def _prior_name(prior) -> str:
+    return f"{prior.bias:g}, {1000 * prior.min_height:g}, {prior.noise_sigmas:g}"
+
+
+def _print_table(name: str, table, chosen) -> None:
     print(f"| {name} | point mean IoU | workpiece IoU |\n| ---: | ---: | ---: |")
     for value, miou, workpiece in table:
         mark = " **chosen**" if value == chosen else ""
-        print(f"| {value if isinstance(value, str) else f'{value:g}'} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
+        shown = value if isinstance(value, str) else f"{value:g}"
+        print(f"| {shown} | {100 * miou:.2f} % | {100 * workpiece:.2f} %{mark} |")
 
 
 def register(subparsers) -> None:

@@ -274,9 +274,11 @@ def _frame_file_validity(path: Path, frame_size: int, *, with_prior: bool = Fals
     except DamagedFileError:
         return "damaged"
     prior = {"prior": np.bool_} if with_prior else {}
-    for expected, validity in (({**_FRAME_ARRAYS, **_SCALES, **prior}, "valid"), ({**_FRAME_ARRAYS, **prior}, "without scales")):
+    planes = ("frame", "labels", "is_grid", "prior")
+    for expected, validity in (({**_FRAME_ARRAYS, **_SCALES, **prior}, "valid"),
+                               ({**_FRAME_ARRAYS, **prior}, "without scales")):
         if set(arrays) == set(expected) and all(
-                arrays[name].shape == ((frame_size, frame_size) if name in ("frame", "labels", "is_grid", "prior") else ())
+                arrays[name].shape == ((frame_size, frame_size) if name in planes else ())
                 and arrays[name].dtype == dtype for name, dtype in expected.items()):
             return validity
     return "damaged"
@@ -401,7 +403,8 @@ def random_crop(frame: np.ndarray, labels: np.ndarray, crop_size: int, rng: np.r
         if (window != IGNORE).any():
             break
     if extra is not None:
-        return frame[..., row:row + crop_size, col:col + crop_size], window, extra[row:row + crop_size, col:col + crop_size]
+        return (frame[..., row:row + crop_size, col:col + crop_size], window,
+                extra[row:row + crop_size, col:col + crop_size])
     return frame[..., row:row + crop_size, col:col + crop_size], window
 
 

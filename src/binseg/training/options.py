@@ -109,8 +109,9 @@ class TrainConfig:
                                 "outside its bin interior background (as `segment --cell` labels it; segment "
                                 "with the same --cell)", type=Path)
     prior_in_loss: bool = _option(False, "data", "train with the height prior's vote in place: the loss sees the "
-                                  "logits after the --init-from model's calibrated prior is added (binseg.height_prior; "
-                                  "view bin only), so the network learns what the prior leaves to it",
+                                  "logits after the --init-from model's calibrated prior is added "
+                                  "(binseg.height_prior; view bin only), so the network learns what the prior "
+                                  "leaves to it",
                                   action="store_true")
     padding_label: str = _option("ignore", "data", "the frame padding's label in the loss: ignore (left out) "
                                  "or background, as in the paper", show_default=True, choices=("ignore", "background"))
