@@ -131,7 +131,10 @@ def test_the_bias_tips_cells_over_the_floor_by_the_margin(rule_model):
         result = segmenter.segment(cloud.points)
         expected = (value > margin) | (on_low & low_flips)
         assert np.array_equal(result.labels == WORKPIECE, expected), (floor is LEFT_FLOOR, bias)
-        # The floor itself (0 mm) never is prior: only the boxes, over the outline.
+        # The floor itself (0 mm) never is prior: only the boxes, over the outline; with the prior off, none.
+        if bias == 0.0:
+            assert result.frame_prior is None
+            continue
         prior_cells = result.prepared.framing.from_frame(result.frame_prior, fill_value=False)
         assert prior_cells.sum() == (np.count_nonzero(value > 0) if floor is WHOLE_FLOOR else
                                      np.count_nonzero((value > 0) & ~on_low))

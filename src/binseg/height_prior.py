@@ -34,7 +34,7 @@ MAX_BIAS = 100.0
 class HeightPrior:
     """The prior's vote: `bias` logits added to the workpiece logit of the cells that stand more than
     max(min_height, noise_sigmas x the scan's noise) above the located floor, below the rim, over the floor's
-    outline. bias 0: the cells are still found (calibration sweeps on them) but do not vote."""
+    outline. bias 0: off."""
 
     bias: float = 0.0
     min_height: float = MIN_HEIGHT
@@ -93,8 +93,8 @@ def floor_outline_cells(polygon_xy: np.ndarray, grid: Grid) -> np.ndarray:
     """(rows, cols) bool: the cells whose centre lies inside the (W, 2) polygon (metres, XY), even-odd rule.
 
     A scanline fill on the cell centres, exact where cv2.fillPoly is not (it also paints cells its outline
-    touches, up to a few cells into thin spikes) and 20x faster than testing every centre (matplotlib.path,
-    not an inference dependency): each edge crossing a row's centre line toggles the cells left of it."""
+    touches, up to a few cells into thin spikes) and 0.5-0.8 ms against 12 ms for testing every centre at
+    288 x 288 (matplotlib.path, not an inference dependency): each edge crossing a row's centre line toggles the cells left of it."""
     rows, cols = grid.shape
     polygon = np.asarray(polygon_xy, np.float64)
     x0, y0 = polygon[:, 0], polygon[:, 1]

@@ -213,8 +213,8 @@ class Segmentation:
     view : what the grid covers: "whole view" (the robust extent of the points), "roi", "bin" (the region's
         roi), or the located bin's surroundings when the whole view did not fit the frame (binseg.segment).
     frame_logits : (2, s, s) float32 logits of the frame (binseg.evaluation.calibrate sweeps margins on them).
-    frame_prior : (s, s) bool, the height prior's cells in the frame (binseg.height_prior), or None without a
-        region; where the height prior's bias was > 0, it was added to their workpiece logit.
+    frame_prior : (s, s) bool, the height prior's cells in the frame (binseg.height_prior), whose workpiece
+        logit got its bias; None without a region or with the prior off.
     localization : how binseg.segment found the bin of this scan: "detected", "tracked" (the bin of an earlier
         scan, verified in this one: binseg.localization.track), or None (not localized).
     """
@@ -255,7 +255,7 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     refine_edges : the points of cells on the mask's edges take the label of the neighbouring cells nearest
         them in height and place (projection.edges); False: every point its cell's label, as in the paper.
     height_prior : its bias is added to the workpiece logit of the region's height-prior cells
-        (binseg.height_prior.HeightPrior; bias 0: the cells are found, for calibration, but do not vote).
+        (binseg.height_prior.HeightPrior; bias 0: off).
     """
     view = "whole view" if config.roi is None else "roi"
     if region is not None and config.roi is None:
@@ -270,8 +270,10 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     if logits.shape != (1, 2, rows, cols):
         raise InputError(f"the model must return logits of shape (1, 2, {rows}, {cols}), got {logits.shape}")
     middle = time.perf_counter()
-    frame_prior = frame_height_prior(prepared, region, height_prior) if region is not None else None
-    bias = height_prior.bias * frame_prior if height_prior.bias and frame_prior is not None else None
+    # Found only where it votes: a model without a prior pays nothing (calibration finds the cells itself).
+    frame_prior = frame_height_prior(prepared, region, height_prior) if region is not None and height_prior.bias \
+        else None
+    bias = None if frame_prior is None else height_prior.bias * frame_prior
     frame_mask = logits_to_frame_mask(logits[0], decision_margin, bias=bias)
     decided = time.perf_counter()
     frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,
