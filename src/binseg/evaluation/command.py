@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 
 from binseg._checks import InputError, check_frame_size
@@ -53,8 +54,9 @@ def _run_calibrate(args) -> int:
     min_heights = (PRIOR_MIN_HEIGHTS if args.prior_min_heights is None
                    else tuple(h / 1000 for h in args.prior_min_heights))
     sigmas = PRIOR_NOISE_SIGMAS if args.prior_sigmas is None else tuple(args.prior_sigmas)
-    if biases is not None:  # every candidate checked before anything runs
-        [HeightPrior(b, m, g) for b in biases for m in min_heights for g in sigmas]
+    if biases is not None:  # every candidate checked (HeightPrior refuses a bad one) before anything runs
+        for bias, min_height, sigma in itertools.product(biases, min_heights, sigmas):
+            HeightPrior(bias, min_height, sigma)
     sources = list_scan_sources(args.data) if args.all_scans else validation_sources(loaded, args.data)
     segmenter = Segmenter.from_loaded(loaded, num_threads=args.num_threads, cell=args.cell, localize=args.localize,
                                       decision_margin=0.0, height_prior=0.0)
