@@ -276,9 +276,7 @@ class Segmenter:
 
     @height_prior.setter
     def height_prior(self, bias: float) -> None:
-        from dataclasses import replace as replaced
-
-        self.prior = replaced(self.prior, bias=bias)
+        self.prior = replace(self.prior, bias=bias)
 
     def _decision(self) -> dict:
         """segment_cloud's decision options, as this Segmenter was built with."""
