@@ -13,7 +13,7 @@ standing over it can be placed by no detection); the whole-rim distance is print
 --sim N: N randomized simulator scans (binseg.simulation, randomize=True, random parts, 320 x 320,
   (--sim-resolution) 4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
   "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns.
---frame-tilt DEG: the simulated scans and their truth turned DEG off level first (tilt_frame).
+--frame-tilt DEG: the simulated scans and their truth turned DEG off level first (scenes.tilted_frame).
 --reference FILE: another version of binseg/localization/bin.py (e.g. `git show main:src/binseg/localization/bin.py
   > /tmp/bin_main.py`), timed beside the current detect_bin on the same clouds (alternating, medians and their
   ratio) and judged on the same scenes: before/after in one run."""
@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from binseg.localization import detect_bin
-from binseg.localization.scenes import ToteScene, bin_truth, make_tote_scene, outline_distance, plane_errors, random_tote_scene
+from binseg.localization.scenes import (ToteScene, bin_truth, make_tote_scene, outline_distance, plane_errors,
+                                       random_tote_scene, tilted_frame)
 
 #: Seeds of the simulated benchmark scenes; the tests use other seeds.
 SIM_SEED = 9000
@@ -92,45 +93,6 @@ def seen_rim_distance(polygon: np.ndarray, truth: dict, points: np.ndarray, *, s
     judged = seen[nearest]
     distance = max(float(to_outline.max()), float(to_truth[judged].max()) if judged.any() else 0.0)
     return distance, float(seen.mean())
-
-
-def tilt_frame(points: np.ndarray, truth: dict, degrees: float, seed: int) -> tuple[np.ndarray, dict]:
-    """The scan and its truth in a world frame off level by `degrees` (about a horizontal axis whose direction
-    the seed draws, through the truth floor's centre): an extrinsic calibration or a support that is not
-    quite level. The simulator's worlds are exactly level, which a detection that favours level floors
-    would exploit; real cells' floors lie 0.2-2 degrees off (docs/LOCALIZATION.md)."""
-    azimuth = np.random.default_rng(seed).uniform(0.0, 2 * np.pi)
-    axis = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
-    angle = np.radians(degrees)
-    cross = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    rotation = np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross   # Rodrigues
-    floor = np.asarray(truth["inner_floor_polygon_xy"] if truth.get("inner_floor_polygon_xy") is not None
-                       else truth["inner_rim_polygon_xy"], dtype=np.float64)
-    centre = np.array([*floor.mean(axis=0), truth["floor_z"]])
-
-    def move(xyz):
-        return (np.asarray(xyz, dtype=np.float64) - centre) @ rotation.T + centre
-
-    def move_plane(plane):
-        plane = np.asarray(plane, dtype=np.float64)
-        normal = rotation @ plane[:3]
-        return np.append(normal, plane[3] + plane[:3] @ centre - normal @ centre)
-
-    def move_polygon(polygon, z):
-        if polygon is None:
-            return None
-        polygon = np.asarray(polygon, dtype=np.float64)
-        return move(np.column_stack([polygon, np.full(len(polygon), z)]))[:, :2]
-
-    moved = dict(truth)
-    moved["floor_plane"] = move_plane(truth["floor_plane"])
-    if truth.get("support_plane") is not None:
-        moved["support_plane"] = move_plane(truth["support_plane"])
-    moved["inner_rim_polygon_xy"] = move_polygon(truth["inner_rim_polygon_xy"], truth["rim_z"])
-    if truth.get("inner_floor_polygon_xy") is not None:
-        moved["inner_floor_polygon_xy"] = move_polygon(truth["inner_floor_polygon_xy"], truth["floor_z"])
-    shape = np.shape(points)
-    return move(np.reshape(points, (-1, 3))).astype(np.float32).reshape(shape), moved
 
 
 def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTION, first_seed: int = SIM_SEED):
@@ -260,7 +222,7 @@ def main() -> None:
                         help="first scene seed (the benchmark set is SIM_SEED; develop on others)")
     parser.add_argument("--frame-tilt", type=float, default=0.0, metavar="DEG",
                         help="judge the simulated scans in a world frame this far off level (each scan about its own "
-                             "horizontal axis; see tilt_frame)")
+                             "horizontal axis; see binseg.localization.scenes.tilted_frame)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-timing", action="store_true")
     parser.add_argument("--verbose", action="store_true")
@@ -299,7 +261,7 @@ def main() -> None:
         for number, (name, points, truth, factors) in enumerate(
                 simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed)):
             if args.frame_tilt:
-                points, truth = tilt_frame(points, truth, args.frame_tilt, seed=args.sim_seed * 1000 + number)
+                points, truth = tilted_frame(points, truth, args.frame_tilt, seed=args.sim_seed * 1000 + number)
             start = time.perf_counter()
             detection = detect_bin(points)
             times.append((time.perf_counter() - start) * 1e3)

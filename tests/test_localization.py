@@ -613,3 +613,37 @@ def test_box_outlines_are_placed_within_3_mm(scene):
 
     detection = detect_bin(make_tote_scene(scene))
     assert outline_distance(detection.inner_polygon_xy, np.asarray(bin_truth(scene)["inner_rim_polygon_xy"])) < 0.003
+
+
+def test_tilted_frame_moves_scan_and_truth_together_and_detection_follows():
+    """scenes.tilted_frame (benchmarks/localization.py --frame-tilt): the truth floor plane turns by the angle,
+    the floor outline's corners stay on it, NaN rows stay NaN; and the tote found in the tilted frame is
+    judged as well as in the level one (the detection does not lean on the simulator's level worlds)."""
+    from binseg.localization.scenes import tilted_frame
+
+    scene = ToteScene(num_parts=6, spacing=0.006, floor_tilt_deg=(0.0, 0.0))
+    points = make_tote_scene(scene)
+    points[:5] = np.nan
+    truth = bin_truth(scene)
+    moved_points, moved = tilted_frame(points, truth, 1.5, seed=4)
+    angle, _ = plane_errors(moved["floor_plane"], np.asarray(truth["floor_plane"]), np.zeros((1, 2)))
+    assert angle == pytest.approx(1.5, abs=1e-6)
+    np.testing.assert_array_equal(np.isnan(moved_points), np.isnan(points))
+    # The floor outline's corners, moved in 3-D, lie on the moved plane: their heights above it are 0.
+    corners = np.column_stack([np.asarray(truth["inner_floor_polygon_xy"]), np.zeros(len(truth["inner_floor_polygon_xy"]))])
+    plane = moved["floor_plane"]
+    moved_xy = np.asarray(moved["inner_floor_polygon_xy"])
+    # x, y of each moved corner with the plane's z there is the corner moved: same distance to the pivot.
+    z = -(moved_xy @ plane[:2] + plane[3]) / plane[2]
+    pivot = np.array([*np.asarray(truth["inner_floor_polygon_xy"]).mean(axis=0), 0.0])
+    np.testing.assert_allclose(np.linalg.norm(np.column_stack([moved_xy, z]) - pivot, axis=1),
+                               np.linalg.norm(corners - pivot, axis=1), atol=1e-9)
+    outlines = []
+    for cloud, record in ((points, truth), (moved_points, moved), tilted_frame(points, truth, 1.5, seed=5)):
+        detection = detect_bin(cloud)
+        angle, height = plane_errors(detection.floor_plane, np.asarray(record["floor_plane"]),
+                                     np.asarray(record["inner_rim_polygon_xy"]))
+        assert detection.kind == "bin" and angle < 0.3 and height < 0.003
+        outlines.append(outline_distance(detection.inner_polygon_xy, np.asarray(record["inner_rim_polygon_xy"])))
+    # The outline moves by a fine cell (3-5 mm here) with the grid's phase, tilted or not (level: 8.8 mm).
+    assert max(outlines[1:]) < outlines[0] + 0.005

@@ -263,3 +263,48 @@ def plane_errors(plane: np.ndarray, truth: np.ndarray, xy: np.ndarray) -> tuple[
     z_plane = -(xy @ plane[:2] + plane[3]) / plane[2]
     z_truth = -(xy @ truth[:2] + truth[3]) / truth[2]
     return angle, float(np.abs(z_plane - z_truth).max())
+
+
+def tilted_frame(points: np.ndarray, truth: dict, degrees: float, seed: int) -> tuple[np.ndarray, dict]:
+    """The scan and its truth in a world frame off level by `degrees` (about a horizontal axis whose direction
+    the seed draws, through the truth floor's centre): an extrinsic calibration or a support that is not
+    quite level. The simulator's worlds are exactly level, which a detection that favours level floors
+    would exploit; the real PhoXi scans' floors lie 0.2-1.7 degrees off (docs/LOCALIZATION.md).
+
+    points : (N, 3) or (H, W, 3), NaN rows kept. truth : a bin_truth record (numpy or lists).
+    Returns (points float32 of the same shape, a new truth record: floor and support planes and the
+    outlines moved; rim_z and floor_z, heights at the pivot, stay)."""
+    from scipy.spatial.transform import Rotation
+
+    azimuth = np.random.default_rng(seed).uniform(0.0, 2 * np.pi)
+    rotation = Rotation.from_rotvec(np.radians(degrees) * np.array([np.cos(azimuth), np.sin(azimuth), 0.0])).as_matrix()
+    outline = next((truth.get(key) for key in ("inner_floor_polygon_xy", "inner_rim_polygon_xy")
+                    if truth.get(key) is not None), None)
+    finite = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    centre_xy = (np.asarray(outline, dtype=np.float64).mean(axis=0) if outline is not None
+                 else np.nanmedian(finite[:, :2], axis=0))
+    centre = np.array([*centre_xy, truth["floor_z"]])
+
+    def move(xyz):
+        return (np.asarray(xyz, dtype=np.float64) - centre) @ rotation.T + centre
+
+    def move_plane(plane):
+        plane = np.asarray(plane, dtype=np.float64)
+        normal = rotation @ plane[:3]
+        return np.append(normal, plane[3] + plane[:3] @ centre - normal @ centre)
+
+    def move_polygon(polygon, z):
+        if polygon is None:
+            return None
+        polygon = np.asarray(polygon, dtype=np.float64)
+        return move(np.column_stack([polygon, np.full(len(polygon), z)]))[:, :2]
+
+    moved = dict(truth)
+    moved["floor_plane"] = move_plane(truth["floor_plane"])
+    if truth.get("support_plane") is not None:
+        moved["support_plane"] = move_plane(truth["support_plane"])
+    moved["inner_rim_polygon_xy"] = move_polygon(truth["inner_rim_polygon_xy"], truth["rim_z"])
+    if truth.get("inner_floor_polygon_xy") is not None:
+        moved["inner_floor_polygon_xy"] = move_polygon(truth["inner_floor_polygon_xy"], truth["floor_z"])
+    shape = np.shape(points)
+    return move(np.reshape(points, (-1, 3))).astype(np.float32).reshape(shape), moved
