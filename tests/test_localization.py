@@ -647,3 +647,32 @@ def test_tilted_frame_moves_scan_and_truth_together_and_detection_follows():
         outlines.append(outline_distance(detection.inner_polygon_xy, np.asarray(record["inner_rim_polygon_xy"])))
     # The outline moves by a fine cell (3-5 mm here) with the grid's phase, tilted or not (level: 8.8 mm).
     assert max(outlines[1:]) < outlines[0] + 0.005
+
+
+def _floor_with_plates(seed: int, *, thickness: float, cover: float, noise: float = 0.008, num: int = 20000):
+    """(num, 3) points of a 0.5 m floor at z = 0 seen with `noise` metres of noise, `cover` of its 5 cm squares
+    under plates `thickness` thick (a bin of flat parts seen by a far stereo sensor)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, 0.5, (num, 2))
+    square = np.floor(xy / 0.05).astype(int)
+    plate = rng.random((10, 10)) < cover
+    z = np.where(plate[square[:, 0], square[:, 1]], thickness, 0.0) + rng.normal(0.0, noise, num)
+    return np.column_stack([xy, z])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_patch_floor_level_finds_the_floor_under_a_layer_of_plates(seed):
+    """Half a floor under 15 mm plates, 8 mm of noise a point: the points' densest height (_floor_level) lies
+    between floor and plates, the lowest layer of 2 cm patch medians on the floor (truth: z = 0)."""
+    from binseg.localization.bin import _floor_level, _patch_floor_level
+
+    points = _floor_with_plates(seed, thickness=0.015, cover=0.5)
+    level = np.array([0.0, 0.0, 1.0, 0.0])
+    assert _floor_level(points[:, 2], 0.02) > 0.004
+    assert abs(_patch_floor_level(points, level, 0.02)) < 0.001
+    # The support seen under a drafted wall, 6 cm below, is no floor layer.
+    rng = np.random.default_rng(seed)
+    support = np.column_stack([rng.uniform(0.0, 0.5, (3000, 2)), rng.normal(-0.06, 0.008, 3000)])
+    assert abs(_patch_floor_level(np.concatenate([points, support]), level, 0.02)) < 0.001
+    # Too few points for five full patches: no level.
+    assert _patch_floor_level(points[:30], level, 0.02) is None

@@ -9,7 +9,8 @@ docs/LOCALIZATION.md:
 3. on a fine height image around it, rays out of the interior's convex hull find the rim top's inner and
    outer edges; the outline is the inner edges, robustly smoothed, with the outer edge less the rim width
    where a part leans on the wall or a dropout hides the inner edge;
-4. the floor plane is refit on its points and set parallel to the rim when the rim is seen all round.
+4. the floor plane is refit on its points and set parallel to the rim when the rim is seen all round; its
+   level, last, is the lowest layer of the medians of 2 cm patches of its points.
 """
 
 from __future__ import annotations
@@ -43,8 +44,9 @@ MAX_PLANES = 10
 #: (binseg.training.dataset.cache_key). 2: the support under drafted walls and the noise-wide floor cut; 3: the
 #: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets); 4: the support under a wall is
 #: looked for below the basin's contents (not the rim top beside it); 5: a rounded rectangle fitted to the rim edges
-#: replaces the outline where it explains them (_boxy_outline).
-DETECTION_VERSION = 5
+#: replaces the outline where it explains them (_boxy_outline); 6: the floor's level from its lowest layer of
+#: patch medians (_patch_floor_level).
+DETECTION_VERSION = 6
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -774,6 +776,55 @@ def _refit_floor(points: np.ndarray, plane: np.ndarray, tolerance: float) -> tup
     plane = np.append(plane[:3], plane[3] - level)
     residual = height[near] - level if near.sum() else np.zeros(1)
     return plane, float(np.sqrt(np.mean(residual ** 2)))
+
+
+#: Side of the floor patches (metres) and least points in one, for _patch_floor_level.
+FLOOR_PATCH, FLOOR_PATCH_POINTS = 0.02, 8
+#: A layer of patches is the floor's when it is the lowest with at least this share of the densest layer's density.
+FLOOR_LAYER_SHARE = 0.3
+
+
+def _patch_floor_level(points: np.ndarray, plane: np.ndarray, tolerance: float) -> float | None:
+    """The floor's level above `plane` (metres) from patches of its points, or None when too few patches
+    hold enough points: per FLOOR_PATCH square the median height, then the lowest dense layer of those
+    medians (a smoothed histogram of them, bandwidth the noise of a patch median) is the floor's.
+    Under a centimetre of sensor noise, the floor's points and those of thin parts lying on it form one
+    broad hump whose mode lies between the two (_floor_level): a patch median is some sqrt(n) times less
+    noisy, so the floor between the parts and the parts' tops separate into layers, and parts only ever
+    lie above the floor."""
+    height = plane_height(plane, points)
+    mode = _floor_level(height, tolerance)
+    # Below the mode only noise reaches (the support seen under a drafted wall lies 5 cm and more below).
+    keep = (height > mode - 1.5 * tolerance) & (height < mode + 2.0 * tolerance)
+    height, xy = height[keep], points[keep, :2]
+    if len(height) < 5 * FLOOR_PATCH_POINTS:
+        return None
+    cell = np.floor((xy - xy.min(axis=0)) / FLOOR_PATCH).astype(np.int64)
+    key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+    # One sort by patch, then by height within it: the height's rank in [0, 1) rides on the patch number.
+    low, span = float(height.min()), float(np.ptp(height)) * 1.001 + 1e-12
+    order = np.argsort(key + (height - low) / span)
+    sorted_key, sorted_height = key[order], height[order]
+    starts = np.flatnonzero(np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]]))
+    counts = np.diff(np.append(starts, len(order)))
+    medians = 0.5 * (sorted_height[starts + (counts - 1) // 2] + sorted_height[starts + counts // 2])
+    spread = 1.4826 * float(np.median(np.abs(sorted_height - np.repeat(medians, counts))))
+    full = counts >= FLOOR_PATCH_POINTS
+    if full.sum() < 5:
+        return None
+    medians = medians[full]
+    bandwidth = max(1.25 * spread / np.sqrt(float(np.median(counts[full]))), 0.0005)
+    step = bandwidth / 4
+    edges = np.arange(medians.min() - 3 * bandwidth, medians.max() + 3 * bandwidth + step, step)
+    density = ndimage.gaussian_filter1d(np.histogram(medians, bins=edges)[0].astype(np.float64), 4.0, mode="constant")
+    centres = (edges[:-1] + edges[1:]) / 2
+    inner = density[1:-1]
+    peaks = np.flatnonzero((inner >= density[:-2]) & (inner > density[2:]) & (inner > 0)) + 1
+    if not len(peaks):
+        return None
+    lowest = peaks[density[peaks] >= FLOOR_LAYER_SHARE * density[peaks].max()].min()
+    layer = np.abs(medians - centres[lowest]) < 2 * bandwidth
+    return float(np.median(medians[layer])) if layer.any() else float(centres[lowest])
 
 
 #: Least rim cells, and least share of the rays that found the rim, for the rim's plane to set the floor's
@@ -1597,6 +1648,10 @@ def _bin_detection(points: np.ndarray, image: _HeightImage, best: _Candidate, is
                        touches_edge=best.touches_edge, sample_points=image.points)
     if outline is not None and outline.rim_coverage >= MIN_RIM_COVERAGE:
         plane = _level_with_rim(region_points, plane, outline.rim_points, tolerance=tolerance)
+    # The level last, so that the outline, found with the floor as it was, does not move with it.
+    patch_level = _patch_floor_level(region_points, plane, tolerance)
+    if patch_level is not None:
+        plane = np.append(plane[:3], plane[3] - patch_level)
     above_top = _above(image, plane, image.top)
     if outline is not None:
         inner, rim_height, coverage = outline.polygon, outline.rim_height, outline.rim_coverage
