@@ -378,3 +378,81 @@ def test_other_write_errors_pass_through_unchanged(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert raised.value.errno == errno.EIO and not isinstance(raised.value, atomic.DiskFullError)
     assert list(tmp_path.iterdir()) == []
+
+
+def _tilted_table_cloud(tilt_deg: float, seed: int = 0, axis: str = "x") -> tuple[np.ndarray, np.ndarray]:
+    """A z-up cloud of a 1 x 1 m table 2 mm noisy and a 0.4 x 0.5 m wall (normal +y) standing on it, turned
+    tilt_deg about the axis (a sensor tilted by as much, its cloud flipped z up), and the rotation used."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    table = np.column_stack([rng.uniform(-0.5, 0.5, (6000, 2)), rng.normal(-1.5, 0.002, 6000)])
+    wall = np.column_stack([rng.uniform(-0.2, 0.2, 3000), rng.normal(0.1, 0.002, 3000), rng.uniform(-1.5, -1.0, 3000)])
+    rotation = Rotation.from_euler(axis, tilt_deg, degrees=True).as_matrix()
+    return np.concatenate([table, wall]) @ rotation.T, rotation
+
+
+@pytest.mark.parametrize("tilt", [0.0, 20.0, 35.0])
+def test_level_transform_turns_the_largest_upward_plane_level(tilt):
+    """The table's normal (the rotation's z column, known by construction) goes to +z within 0.1 degree; the
+    wall, a plane too, is not taken for the support."""
+    from binseg.io.camera import level_transform
+
+    cloud, rotation = _tilted_table_cloud(tilt)
+    transform = level_transform(cloud)
+    normal = transform[:3, :3] @ rotation @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip(normal[2], -1, 1))) < 0.1
+    np.testing.assert_allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_level_transform_refuses_a_cloud_with_no_upward_plane():
+    from binseg.io.camera import level_transform
+
+    cloud, _ = _tilted_table_cloud(60.0, axis="y")  # the table 60 degrees off (past LEVEL_MAX_TILT_DEG), the wall 90
+    with pytest.raises(InputError, match="--extrinsics"):
+        level_transform(cloud)
+    with pytest.raises(InputError, match="at least 100"):
+        level_transform(np.full((500, 3), np.nan))
+
+
+def test_frame_level_finds_a_tilted_cameras_bin_as_with_extrinsics(tmp_path):
+    """A randomized simulated scan from a camera tilted 28 degrees, saved in the camera frame: read with
+    --frame level, the world's up (the truth floor normal) is +z within half a degree and the bin is found with its
+    floor level; read with --frame camera the floor stands 28 degrees off. --frame level with --extrinsics is
+    refused."""
+    pytest.importorskip("pybullet")
+    from binseg.io.clouds import T_UP_FROM_CAM
+    from binseg.localization import detect_bin
+    from binseg.simulation import simulate_scene
+
+    scan = simulate_scene(num_parts=8, workpiece="random", seed=5, resolution=160, scans_per_scene=1, randomize=True,
+                          factors={"tilt_deg": 28.0, "scene_kind": "bin"})[0]
+    cam_from_world = np.linalg.inv(np.asarray(scan.meta["camera"]["T_world_from_cam"]))
+    flat = scan.points.reshape(-1, 3).astype(np.float64)
+    np.save(tmp_path / "cam.npy", (flat @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]).astype(np.float32)
+            .reshape(scan.points.shape))
+    flipped_from_world = T_UP_FROM_CAM[:3, :3] @ cam_from_world[:3, :3]
+    off_level = {}
+    for frame in ("camera", "level"):
+        cloud = read_cloud(tmp_path / "cam.npy", frame=frame)
+        assert cloud.organized_shape == scan.points.shape[:2]
+        # The world's up in the read frame: the read frame's rotation from the world is R_read @ flipped_from_world.
+        rotation = _rotation_between(flat, cloud.points.astype(np.float64))
+        up = rotation @ np.array([0.0, 0.0, 1.0])
+        off_level[frame] = float(np.degrees(np.arccos(np.clip(up[2], -1, 1))))
+        if frame == "level":
+            detection = detect_bin(cloud.points.reshape(scan.points.shape))
+            assert detection.kind == "bin" and detection.diagnostics["floor_tilt_deg"] < 1.0
+    assert off_level["camera"] == pytest.approx(28.0, abs=0.01) and off_level["level"] < 0.5
+    assert np.degrees(np.arccos(np.clip((flipped_from_world @ [0, 0, 1.0])[2], -1, 1))) == pytest.approx(28.0, abs=0.01)
+    with pytest.raises(InputError, match="not both"):
+        read_cloud(tmp_path / "cam.npy", frame="level", extrinsics=np.eye(4))
+
+
+def _rotation_between(world: np.ndarray, read: np.ndarray) -> np.ndarray:
+    """The rotation R of read = R world + t, from the two clouds' finite rows (Kabsch, scipy)."""
+    from scipy.spatial.transform import Rotation
+
+    finite = np.isfinite(world).all(axis=1) & np.isfinite(read).all(axis=1)
+    a, b = world[finite] - world[finite].mean(axis=0), read[finite] - read[finite].mean(axis=0)
+    return Rotation.align_vectors(b, a)[0].as_matrix()

@@ -452,3 +452,29 @@ def test_bad_recordings_exit_2_with_one_line(tmp_path, capsys, rule_model, boxes
     assert err.startswith("binseg segment: error: ") and len(err.splitlines()) == 1 and "Traceback" not in err
     assert re.search(message, err), err
     assert not out.exists() and not (tmp_path / "labelled.mcap").exists()
+
+
+def test_read_clouds_level_turns_a_tilted_cameras_clouds_level_once(tmp_path):
+    """--frame level on a recording: a camera tilted 25 degrees over a table (camera-frame clouds); every cloud
+    comes out with the table level (its points' heights spread by their 2 mm noise only), the same rotation
+    for all (levelled on the first), and extrinsics beside it are refused."""
+    from scipy.spatial.transform import Rotation
+
+    from binseg.io.clouds import T_UP_FROM_CAM
+    from binseg.io.rosbag import placement_transform
+
+    rng = np.random.default_rng(3)
+    table = np.column_stack([rng.uniform(-0.5, 0.5, (4000, 2)), rng.normal(-1.2, 0.002, 4000)])
+    tilted = table @ Rotation.from_euler("y", 25.0, degrees=True).as_matrix().T
+    first, second = tilted @ T_UP_FROM_CAM[:3, :3].T, (tilted + [0.0, 0.0, 0.01]) @ T_UP_FROM_CAM[:3, :3].T
+    messages = [(TOPIC, CLOUD, lambda ts, p=p: cloud_message(ts, p, PLAIN_F64), 10**9 * (i + 1))
+                for i, p in enumerate((first, second))]
+    recording = write_recording(tmp_path, "mcap", messages)
+    clouds = list(read_clouds(recording, TOPIC, frame="level"))
+    for cloud in clouds:
+        assert np.std(cloud.points[:, 2]) < 0.003  # 25 degrees off, the heights would spread by 0.12 m
+    # One rotation for both: the second cloud is the first moved by 1 cm along the tilted frame's z.
+    moved = clouds[1].points.astype(np.float64) - clouds[0].points.astype(np.float64)
+    np.testing.assert_allclose(moved, np.broadcast_to(moved[0], moved.shape), atol=1e-5)
+    with pytest.raises(InputError, match="not both"):
+        placement_transform(extrinsics=np.eye(4), frame="level")

@@ -23,7 +23,9 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--units", choices=tuple(UNITS), default="m", help="units of the file (default m)")
     group.add_argument("--frame", choices=FRAMES, default="auto",
                        help="world: z already up; camera: camera-frame cloud looking down (distance becomes "
-                            "height); auto: camera for depth images without extrinsics (default)")
+                            "height); level: a camera-frame cloud from a tilted sensor without extrinsics, turned "
+                            "so that the largest plane facing up (table, floor) is level; auto: camera for depth "
+                            "images without extrinsics (default)")
     group.add_argument("--depth-scale", type=float, default=0.001, help="metres per count of a 16-bit depth PNG")
 
 

@@ -198,3 +198,58 @@ def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
     x = (u - np.float32(intrinsics.cx)) * z / np.float32(intrinsics.fx)
     y = (v - np.float32(intrinsics.cy)) * z / np.float32(intrinsics.fy)
     return np.stack([x, y, z], axis=-1).reshape(-1, 3)
+
+
+#: --frame level: the support is the largest plane whose normal lies within this many degrees of the flipped
+#: optical axis (a camera tilted further than this sees walls as squarely as floors).
+LEVEL_MAX_TILT_DEG = 40.0
+#: Points the plane search reads (a random subset), and planes it looks at before giving up.
+LEVEL_MAX_POINTS, LEVEL_MAX_PLANES = 50_000, 4
+
+
+def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_DEG, seed: int = 0) -> np.ndarray:
+    """(4, 4) rotation about the origin that turns a roughly z-up cloud so that its support is level: the
+    largest plane facing up (normal within max_tilt_deg of +z: a table, a floor, a bin's floor) gets the
+    normal +z. For a camera-frame cloud flipped z up (T_UP_FROM_CAM) from a tilted sensor with no
+    extrinsics: what a robot cell levels with a calibration, found on the scan itself.
+
+    points : (N, 3) or (H, W, 3) float, metres, NaN rows allowed. Raises InputError when no such plane is
+    in view (give the camera's extrinsics instead).
+    """
+    import open3d as o3d
+
+    from binseg.localization.plane import fit_plane
+
+    flat = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    flat = flat[np.isfinite(flat).all(axis=1)]
+    if len(flat) < 100:
+        raise InputError(f"--frame level needs at least 100 finite points to find the support, got {len(flat)}")
+    rng = np.random.default_rng(seed)
+    if len(flat) > LEVEL_MAX_POINTS:
+        flat = flat[rng.choice(len(flat), LEVEL_MAX_POINTS, replace=False)]
+    # Inliers within 4 mm per metre of range (a stereo sensor's noise grows with distance), at least 5 mm.
+    threshold = max(0.005, 0.004 * float(np.median(np.linalg.norm(flat, axis=1))))
+    o3d.utility.random.seed(seed)
+    best, remaining = None, flat
+    for _ in range(LEVEL_MAX_PLANES):
+        if len(remaining) < 100:
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(remaining))
+        _, inliers = cloud.segment_plane(distance_threshold=threshold, ransac_n=3, num_iterations=500)
+        inliers = np.asarray(inliers)
+        if len(inliers) < 100:
+            break
+        plane = fit_plane(remaining[inliers])           # total least squares, normal up
+        tilt = float(np.degrees(np.arccos(np.clip(plane[2], -1.0, 1.0))))
+        if tilt <= max_tilt_deg and (best is None or len(inliers) > best[1]):
+            best = (plane[:3], len(inliers))
+        remaining = np.delete(remaining, inliers, axis=0)
+    if best is None:
+        raise InputError(f"--frame level found no plane facing up (within {max_tilt_deg:g} degrees of the camera's "
+                         "axis) to level the cloud on; give the camera's extrinsics (--extrinsics T_world_from_cam)")
+    from scipy.spatial.transform import Rotation
+
+    rotation = Rotation.align_vectors([[0.0, 0.0, 1.0]], [best[0]])[0].as_matrix()
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    return transform

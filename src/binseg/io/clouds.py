@@ -15,10 +15,10 @@ import numpy as np
 from binseg._checks import InputError, check_depth_image
 from binseg.io.atomic import atomic_write_bytes
 from binseg.io.npz import DAMAGED_FILE_ERRORS, read_npz
-from binseg.io.camera import Intrinsics, check_transform, depth_to_points, read_extrinsics, read_intrinsics
+from binseg.io.camera import Intrinsics, check_transform, depth_to_points, level_transform, read_extrinsics, read_intrinsics
 from binseg.types import UNITS, PointCloud
 
-FRAMES = ("auto", "world", "camera")
+FRAMES = ("auto", "world", "camera", "level")
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".xyzn", ".pts", ".txt", ".csv", ".png")
 #: Rotation by 180 degrees about the camera x axis: camera (x right, y down, z forward) -> a z-up frame
 #: whose height is minus the distance along the optical axis.
@@ -189,7 +189,9 @@ def read_cloud(
         applied after the units conversion.
     units : units of the file's coordinates (depth PNGs: of depth_scale * counts): m, cm, mm or inch.
     frame : "world" (already z up), "camera" (a camera-frame cloud looking down: distance to the sensor
-        becomes height), or "auto" (camera for depth images without extrinsics, world otherwise).
+        becomes height), "level" (a camera-frame cloud from a tilted sensor: as "camera", then turned so that
+        the largest plane facing up is level, camera.level_transform), or "auto" (camera for depth images
+        without extrinsics, world otherwise).
     depth_scale : metres per count in a 16-bit depth PNG (before units are applied use units="m").
     """
     path = Path(path)
@@ -261,10 +263,12 @@ def read_cloud(
         extrinsics = read_extrinsics(extrinsics)
     if extrinsics is not None:
         transform = check_transform(extrinsics, "extrinsics")
-        if frame == "camera":
-            raise InputError("give either --extrinsics (camera-to-world) or --frame camera, not both")
+        if frame in ("camera", "level"):
+            raise InputError(f"give either --extrinsics (camera-to-world) or --frame {frame}, not both")
     elif frame == "camera" or (frame == "auto" and is_depth_image):
         transform = T_UP_FROM_CAM
+    elif frame == "level":
+        transform = level_transform(points @ T_UP_FROM_CAM[:3, :3].T) @ T_UP_FROM_CAM
     else:
         transform = None
     if transform is not None:

@@ -365,16 +365,17 @@ def pointcloud2_to_points(message, *, name: str = "PointCloud2 message") -> np.n
 
 def placement_transform(*, extrinsics=None, frame: str = "world") -> np.ndarray | None:
     """The 4x4 transform that brings a recording's points z up, checked once: the extrinsics (T_world_from_cam,
-    an array or a file path), or the camera-looking-down flip for frame="camera", or None ("world" / "auto")."""
+    an array or a file path), or the camera-looking-down flip for frame="camera" (and "level", which is then
+    levelled on the points: camera.level_transform), or None ("world" / "auto")."""
     from binseg.io.camera import check_transform, read_extrinsics
     from binseg.io.clouds import FRAMES, T_UP_FROM_CAM
 
     if frame not in FRAMES:
         raise InputError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}")
     if extrinsics is None:
-        return T_UP_FROM_CAM if frame == "camera" else None
-    if frame == "camera":
-        raise InputError("give either --extrinsics (camera-to-world) or --frame camera, not both")
+        return T_UP_FROM_CAM if frame in ("camera", "level") else None  # "level": levelled on the points after
+    if frame in ("camera", "level"):
+        raise InputError(f"give either --extrinsics (camera-to-world) or --frame {frame}, not both")
     if not isinstance(extrinsics, np.ndarray):
         return read_extrinsics(extrinsics)
     return check_transform(extrinsics, "extrinsics")
@@ -386,7 +387,8 @@ def message_to_cloud(recorded: RecordedMessage, *, units: str = "m", extrinsics=
     for a file: units scale, all-zero points of an organized cloud become missing, then the transform.
 
     extrinsics : 4x4 camera-to-world T_world_from_cam (or a file path); frame : "world" / "auto" (as given)
-    or "camera" (a camera-frame cloud looking down: distance becomes height). See placement_transform.
+    or "camera" (a camera-frame cloud looking down: distance becomes height), or "level" (as "camera", then
+    turned so that the largest plane facing up is level). See placement_transform.
     """
     from binseg.io.clouds import _unit_scale
 
@@ -404,6 +406,11 @@ def message_to_cloud(recorded: RecordedMessage, *, units: str = "m", extrinsics=
         raise InputError(f"{name} has no valid points: all {len(flat)} are NaN, inf or zero; a frame without returns?")
     if transform is not None:
         flat = (flat.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]).astype(np.float32)
+    if frame == "level" and extrinsics is None:
+        from binseg.io.camera import level_transform
+
+        rotation = level_transform(flat)[:3, :3]
+        flat = (flat.astype(np.float64) @ rotation.T).astype(np.float32)
     fields = {key: getattr(recorded, key) for key in ("index", "topic", "log_time_ns", "stamp_ns", "frame_id",
                                                       "message")}
     return RecordedCloud(**fields, points=flat.reshape(shape))
@@ -417,8 +424,15 @@ def read_clouds(path: str | os.PathLike, topic: str | None = None, *, units: str
     Yields RecordedCloud (index, topic, stamp_ns, log_time_ns, frame_id, points, message) in recording order;
     raises InputError at the first message that cannot be read or decoded.
     """
+    from binseg.io.camera import level_transform
+
     transform = placement_transform(extrinsics=extrinsics, frame=frame)  # read and checked once
+    to_level = frame == "level" and extrinsics is None
     for recorded in read_messages(path, topic):
+        if to_level:
+            # Levelled once, on the first cloud: a cell's camera stays put, and each search costs tens of ms.
+            transform = level_transform(message_to_cloud(recorded, units=units, extrinsics=transform).points) @ transform
+            to_level = False
         yield message_to_cloud(recorded, units=units, extrinsics=transform)
 
 
