@@ -61,6 +61,9 @@ def judge(detection, truth: dict, points: np.ndarray | None = None) -> tuple[boo
     return (detection.is_bin and angle < 1 and height < 0.005 and outline < 0.01), angle, height, outline
 
 
+#: The confidence summary: detections at least this confident, and what counts as far off (unusable for segment).
+CONFIDENT, FAR_FLOOR, FAR_OUTLINE = 0.8, 0.02, 0.05
+
 #: A truth rim point is seen when the scan holds a point within SEEN_RADIUS of it (XY) at rim height
 #: (within SEEN_BAND below the rim top, or just above it).
 SEEN_RADIUS, SEEN_BAND = 0.01, 0.03
@@ -256,7 +259,7 @@ def main() -> None:
         print(f"procedural: {passed} of {args.scenes} scenes within 1 deg / 5 mm / 1 cm ({passed / args.scenes:.0%})"
               + (f"; reference {reference_passed} of {args.scenes}" if reference is not None else ""))
     if args.sim:
-        passed, passed_strict, times, reasons = 0, 0, [], {}
+        passed, passed_strict, times, reasons, by_confidence = 0, 0, [], {}, []
         reference_passed, reference_times = 0, []
         for number, (name, points, truth, factors) in enumerate(
                 simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed)):
@@ -277,6 +280,8 @@ def main() -> None:
             passed_strict += strict[0]
             reason = "ok" if ok else ("kind" if detection.kind != truth["kind"] else
                                       "floor" if angle >= 1 or height >= 0.005 else "outline")
+            far_off = detection.kind != truth["kind"] or height >= FAR_FLOOR or outline >= FAR_OUTLINE
+            by_confidence.append((detection.confidence >= CONFIDENT, ok, far_off))
             reasons[reason] = reasons.get(reason, 0) + 1
             line = (f"{name}: {truth['kind'][:4]}->{detection.kind:12s} floor {angle:.2f} deg {height * 1e3:5.1f} mm, "
                     f"outline {outline * 1e3:6.1f} mm (whole rim {strict[3] * 1e3:6.1f} mm) "
@@ -293,6 +298,12 @@ def main() -> None:
               f"{args.sim_resolution} scan"
               + (f"; reference {reference_passed} of {len(times)}, median {np.median(reference_times):.1f} ms"
                  if reference is not None else ""))
+        for confident in (True, False):
+            rows = [(ok, far) for sure, ok, far in by_confidence if sure == confident]
+            if rows:
+                print(f"confidence {'>=' if confident else '<'} {CONFIDENT}: {len(rows)} scans, "
+                      f"{sum(ok for ok, _ in rows)} within the thresholds, {sum(far for _, far in rows)} far off "
+                      f"(wrong kind, floor >= {FAR_FLOOR * 1e3:.0f} mm or outline >= {FAR_OUTLINE * 1e2:.0f} cm)")
 
 
 if __name__ == "__main__":
