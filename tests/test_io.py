@@ -456,3 +456,30 @@ def _rotation_between(world: np.ndarray, read: np.ndarray) -> np.ndarray:
     finite = np.isfinite(world).all(axis=1) & np.isfinite(read).all(axis=1)
     a, b = world[finite] - world[finite].mean(axis=0), read[finite] - read[finite].mean(axis=0)
     return Rotation.align_vectors(b, a)[0].as_matrix()
+
+
+def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_path, capsys):
+    """An organized cloud made from a depth image with intrinsics is in its camera's frame; the same points turned
+    z up (flipped, moved 2 m up), or turned by 5 degrees, are not; a flat wall too little deep says nothing. The
+    CLI notes it on stderr when such a cloud is read as z up, and not when --frame level reads it."""
+    from binseg.cli import main
+    from binseg.io.camera import looks_like_camera_frame
+    from binseg.io.clouds import T_UP_FROM_CAM
+    from scipy.spatial.transform import Rotation
+
+    rows, cols = np.mgrid[0:60, 0:80]
+    depth = 1.5 + 0.2 * ((rows - 30) ** 2 + (cols - 40) ** 2 < 300)  # a floor with a 20 cm deep pit
+    intrinsics = Intrinsics(fx=70.0, fy=70.0, cx=39.5, cy=29.5)
+    cloud = depth_to_points(depth.astype(np.float32), intrinsics).reshape(60, 80, 3)
+    cloud[5, 5] = np.nan
+    assert looks_like_camera_frame(cloud)
+    up = cloud.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T + [0.0, 0.0, 2.0]
+    assert not looks_like_camera_frame(up.reshape(60, 80, 3))
+    turned = cloud.reshape(-1, 3) @ Rotation.from_euler("x", 5, degrees=True).as_matrix().T
+    assert not looks_like_camera_frame(turned.reshape(60, 80, 3))
+    assert not looks_like_camera_frame(depth_to_points(np.full((60, 80), 1.5, np.float32), intrinsics).reshape(60, 80, 3))
+    np.save(tmp_path / "cam.npy", cloud)
+    for frame, noted in (("auto", True), ("level", False)):
+        assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
+                     "--out", str(tmp_path / frame)]) == 0
+        assert ("looks like a camera-frame cloud" in capsys.readouterr().err) == noted

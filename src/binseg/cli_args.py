@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,11 +31,19 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def load_input_cloud(path: Path, args):
-    """read_cloud with the options of add_input_arguments."""
+    """read_cloud with the options of add_input_arguments; an organized cloud read as z up (no extrinsics, --frame
+    auto or world) that is in fact in its camera's frame gets a note on stderr naming the options."""
+    from binseg.io.camera import looks_like_camera_frame
     from binseg.io.clouds import read_cloud
 
-    return read_cloud(path, intrinsics=args.intrinsics, extrinsics=args.extrinsics, units=args.units,
-                      frame=args.frame, depth_scale=args.depth_scale)
+    cloud = read_cloud(path, intrinsics=args.intrinsics, extrinsics=args.extrinsics, units=args.units,
+                       frame=args.frame, depth_scale=args.depth_scale)
+    if args.extrinsics is None and args.frame in ("auto", "world") and cloud.organized_shape is not None \
+            and args.intrinsics is None and looks_like_camera_frame(cloud.points.reshape(*cloud.organized_shape, 3)):
+        print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z up; "
+              "give --extrinsics T_world_from_cam, or --frame level (a tilted camera) or --frame camera",
+              file=sys.stderr)
+    return cloud
 
 
 def add_roi_argument(parser) -> None:

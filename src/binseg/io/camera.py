@@ -253,3 +253,29 @@ def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_
     transform = np.eye(4)
     transform[:3, :3] = rotation
     return transform
+
+
+def looks_like_camera_frame(points: np.ndarray, *, min_depth_spread: float = 0.02, tolerance: float = 1e-4) -> bool:
+    """Whether an organized (H, W, 3) cloud is in its camera's optical frame: every point in front of the camera
+    (z > 0), with x / z linear in the column and y / z linear in the row (the pinhole model), over a depth spread of
+    at least min_depth_spread metres. Any other frame (z up, turned or moved) breaks the ratios wherever the depth
+    varies; an undistorted lens model may break them too (then this says False).
+    tolerance : largest residual of the ratios' least-squares lines (dimensionless)."""
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 3 or points.shape[2] != 3 or min(points.shape[:2]) < 4:
+        return False
+    stride = max(1, int(np.sqrt(points.shape[0] * points.shape[1] / 20_000)))  # ~20k pixels tell as much as all
+    rows, cols = np.nonzero(np.isfinite(points[::stride, ::stride]).all(axis=2))
+    rows, cols = rows * stride, cols * stride
+    if len(rows) < 100:
+        return False
+    xyz = points[rows, cols]
+    if (xyz[:, 2] <= 0).mean() > 0.001 or np.ptp(xyz[:, 2]) < min_depth_spread:
+        return False
+    front = xyz[:, 2] > 0
+    for ratio, pixel in ((xyz[front, 0] / xyz[front, 2], cols[front]), (xyz[front, 1] / xyz[front, 2], rows[front])):
+        design = np.column_stack([pixel, np.ones(len(pixel))]).astype(np.float64)
+        coefficients = np.linalg.lstsq(design, ratio, rcond=None)[0]
+        if np.percentile(np.abs(design @ coefficients - ratio), 99) > tolerance:
+            return False
+    return True
