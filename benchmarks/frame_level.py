@@ -10,9 +10,7 @@ Without a DATASET_GROUP, eight randomized scans are simulated under out/benchmar
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
@@ -22,16 +20,9 @@ FRAMES = ("world", "camera", "level")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("groups", type=Path, nargs="*",
-                        help="folders of datasets of randomized scans (default: a small set simulated here)")
-    parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
-    args = parser.parse_args()
-    if not args.groups:
-        sys.path.insert(0, str(Path(__file__).parent))
-        from _sample_data import randomized_group
+    from _sample_data import parse_group_arguments
 
-        args.groups = [randomized_group()]
+    args = parse_group_arguments(__doc__.splitlines()[0])
 
     from binseg.evaluation.metrics import confusion_matrix, iou_per_class
     from binseg.io.clouds import read_cloud

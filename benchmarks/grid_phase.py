@@ -12,9 +12,7 @@ of a majority vote over the first 3 and all 5 shifted grids (3 or 5 network pass
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 
@@ -23,15 +21,9 @@ SHIFTS = ((0.0, 0.0), (0.001, 0.0), (0.0, 0.001), (0.001, 0.001), (0.0005, 0.001
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("groups", type=Path, nargs="*",
-                        help="folders of datasets of randomized scans (default: a small set simulated here)")
-    parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
-    args = parser.parse_args()
-    if not args.groups:
-        from _sample_data import randomized_group
+    from _sample_data import parse_group_arguments
 
-        args.groups = [randomized_group()]
+    args = parse_group_arguments(__doc__.splitlines()[0])
 
     from binseg.evaluation.metrics import confusion_matrix, iou_per_class
     from binseg.io.layout import read_scan

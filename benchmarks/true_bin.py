@@ -14,7 +14,6 @@ IoU for both, and for the scans whose detection benchmarks/localization.py's jud
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -38,17 +37,11 @@ def true_region(truth: dict):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("groups", type=Path, nargs="*",
-                        help="folders of datasets of randomized scans (default: a small set simulated here)")
-    parser.add_argument("--model", type=Path, default=None, help="checkpoint (default: shipped)")
-    parser.add_argument("--per-scan", action="store_true",
-                        help="also a table of every scan: point mean IoU with each bin and the detection's errors")
-    args = parser.parse_args()
-    if not args.groups:
-        from _sample_data import randomized_group
+    from _sample_data import parse_group_arguments
 
-        args.groups = [randomized_group()]
+    args = parse_group_arguments(__doc__.splitlines()[0], lambda parser: parser.add_argument(
+        "--per-scan", action="store_true",
+        help="also a table of every scan: point mean IoU with each bin and the detection's errors"))
     sys.path.insert(0, str(Path(__file__).parent))
     from localization import judge
 
