@@ -436,7 +436,7 @@ def test_frame_level_finds_a_tilted_cameras_bin_as_with_extrinsics(tmp_path):
     for frame in ("camera", "level"):
         cloud = read_cloud(tmp_path / "cam.npy", frame=frame)
         assert cloud.organized_shape == scan.points.shape[:2]
-        # The world's up in the read frame: the read frame's rotation from the world is R_read @ flipped_from_world.
+        # The world's up in the frame read: the rotation from the world's points to the points read (Kabsch).
         rotation = _rotation_between(flat, cloud.points.astype(np.float64))
         up = rotation @ np.array([0.0, 0.0, 1.0])
         off_level[frame] = float(np.degrees(np.arccos(np.clip(up[2], -1, 1))))
