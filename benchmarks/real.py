@@ -1,7 +1,7 @@
 """The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
 
     .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx] [--track]
-        [--no-refine-edges]
+        [--no-refine-edges] [--frame camera|level]
 
 Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
 would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
@@ -9,6 +9,9 @@ left out), so they are what pose estimation sees. Prints one markdown row per sc
 The PhoXi scans are a development set: nothing in binseg is fitted to them.
 By default each scan gets its own bin detection; --track segments them in order with one Segmenter that tracks
 the bin (binseg.localization.track), as a cell that scans one bin again and again would.
+--frame camera|level: the scans as a cell without extrinsics would read them: each scan's points taken back to its
+camera's frame (the scan's own T_world_from_cam, inverted), then read as `--frame camera` or `--frame level` reads
+a camera-frame cloud (flipped z up; level: then levelled, binseg.io.level_transform).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     parser.add_argument("--track", action="store_true", help="one bin-tracking Segmenter for the scans, in order")
+    parser.add_argument("--frame", choices=("camera", "level"), default=None,
+                        help="read the scans as without extrinsics (see above)")
     from binseg.segment import add_decision_arguments, add_localize_arguments
 
     add_localize_arguments(parser)  # default: as the model recommends, as `binseg segment` does
@@ -44,6 +49,8 @@ def main() -> None:
                                decision_margin=args.decision_margin, track_bin=args.track,
                                refine_edges=args.refine_edges, height_prior=args.height_prior)
     scans = read_dataset_scans(args.data)
+    if args.frame is not None:
+        scans = [_without_extrinsics(scan, args.frame) for scan in scans]
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
           f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}; height prior: "
           f"{segmenter.height_prior:g}; edge points refined: "
@@ -72,6 +79,22 @@ def main() -> None:
     print(f"| **all points** | {total.sum():,} | | {background:.2%} | {workpiece:.2%} | "
           f"**{(background + workpiece) / 2:.2%}** | |")
     print(f"\nmean over scans of the mean IoU: {np.mean(per_scan):.2%}")
+
+
+def _without_extrinsics(scan, frame: str):
+    """The scan with its points as `--frame camera|level` reads them from its camera's frame."""
+    import dataclasses
+
+    from binseg.io.camera import level_transform
+    from binseg.io.clouds import T_UP_FROM_CAM
+
+    cam_from_world = np.linalg.inv(np.asarray(scan.meta["camera"]["T_world_from_cam"], dtype=np.float64))
+    flat = scan.points.reshape(-1, 3).astype(np.float64)
+    transform = T_UP_FROM_CAM @ cam_from_world
+    up = flat @ transform[:3, :3].T + transform[:3, 3]
+    if frame == "level":
+        up = up @ level_transform(up)[:3, :3].T
+    return dataclasses.replace(scan, points=up.astype(np.float32).reshape(scan.points.shape))
 
 
 if __name__ == "__main__":

@@ -483,3 +483,20 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
         assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
                      "--out", str(tmp_path / frame)]) == 0
         assert ("looks like a camera-frame cloud" in capsys.readouterr().err) == noted
+
+
+def test_level_transform_takes_the_support_under_a_larger_tilted_face():
+    """A part's face tilted 25 degrees, twice as many points as the table under it: the table is levelled (the
+    face has the table below its plane, the table has nothing below it), within 0.1 degree."""
+    from scipy.spatial.transform import Rotation
+
+    from binseg.io.camera import level_transform
+
+    rng = np.random.default_rng(1)
+    table = np.column_stack([rng.uniform(-0.5, 0.5, (4000, 2)), rng.normal(-1.5, 0.002, 4000)])
+    face = np.column_stack([rng.uniform(-0.3, 0.3, (8000, 2)), rng.normal(0.0, 0.002, 8000)])
+    face = face @ Rotation.from_euler("y", 25, degrees=True).as_matrix().T + [0.0, 0.0, -1.3]
+    camera = Rotation.from_euler("x", 20, degrees=True).as_matrix()
+    transform = level_transform(np.concatenate([table, face]) @ camera.T)
+    normal = transform[:3, :3] @ camera @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip(normal[2], -1, 1))) < 0.1

@@ -203,15 +203,19 @@ def depth_to_points(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
 #: --frame level: the support is the largest plane whose normal lies within this many degrees of the flipped
 #: optical axis (a camera tilted further than this sees walls as squarely as floors).
 LEVEL_MAX_TILT_DEG = 40.0
-#: Points the plane search reads (a random subset), and planes it looks at before giving up.
-LEVEL_MAX_POINTS, LEVEL_MAX_PLANES = 50_000, 4
+#: Points the plane search reads (a random subset), and planes it looks at.
+LEVEL_MAX_POINTS, LEVEL_MAX_PLANES = 50_000, 6
+#: Planes facing up with at least this share of the largest one's points compete for the support.
+LEVEL_MIN_SHARE = 0.2
 
 
 def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_DEG, seed: int = 0) -> np.ndarray:
-    """(4, 4) rotation about the origin that turns a roughly z-up cloud so that its support is level: the
-    largest plane facing up (normal within max_tilt_deg of +z: a table, a floor, a bin's floor) gets the
-    normal +z. For a camera-frame cloud flipped z up (T_UP_FROM_CAM) from a tilted sensor with no
-    extrinsics: what a robot cell levels with a calibration, found on the scan itself.
+    """(4, 4) rotation about the origin that turns a roughly z-up cloud so that its support is level: of the
+    large planes facing up (normal within max_tilt_deg of +z, at least LEVEL_MIN_SHARE of the largest one's
+    points), the one with the fewest points below it gets the normal +z. What carries the rest lies under it
+    (a table, a floor, a bin's floor), while a large part's tilted face has the floor and other parts below its
+    plane. For a camera-frame cloud flipped z up (T_UP_FROM_CAM) from a tilted sensor with no extrinsics: what a
+    robot cell levels with a calibration, found on the scan itself.
 
     points : (N, 3) or (H, W, 3) float, metres, NaN rows allowed. Raises InputError when no such plane is
     in view (give the camera's extrinsics instead).
@@ -230,7 +234,7 @@ def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_
     # Inliers within 4 mm per metre of range (a stereo sensor's noise grows with distance), at least 5 mm.
     threshold = max(0.005, 0.004 * float(np.median(np.linalg.norm(flat, axis=1))))
     o3d.utility.random.seed(seed)
-    best, remaining = None, flat
+    facing_up, remaining = [], flat
     for _ in range(LEVEL_MAX_PLANES):
         if len(remaining) < 100:
             break
@@ -240,16 +244,18 @@ def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_
         if len(inliers) < 100:
             break
         plane = fit_plane(remaining[inliers])           # total least squares, normal up
-        tilt = float(np.degrees(np.arccos(np.clip(plane[2], -1.0, 1.0))))
-        if tilt <= max_tilt_deg and (best is None or len(inliers) > best[1]):
-            best = (plane[:3], len(inliers))
+        if np.degrees(np.arccos(np.clip(plane[2], -1.0, 1.0))) <= max_tilt_deg:
+            facing_up.append((plane, len(inliers)))
         remaining = np.delete(remaining, inliers, axis=0)
-    if best is None:
+    if not facing_up:
         raise InputError(f"--frame level found no plane facing up (within {max_tilt_deg:g} degrees of the camera's "
                          "axis) to level the cloud on; give the camera's extrinsics (--extrinsics T_world_from_cam)")
     from scipy.spatial.transform import Rotation
 
-    rotation = Rotation.align_vectors([[0.0, 0.0, 1.0]], [best[0]])[0].as_matrix()
+    largest = max(count for _, count in facing_up)
+    support = min((plane for plane, count in facing_up if count >= LEVEL_MIN_SHARE * largest),
+                  key=lambda plane: float(np.mean(flat @ plane[:3] + plane[3] < -3 * threshold)))
+    rotation = Rotation.align_vectors([[0.0, 0.0, 1.0]], [support[:3]])[0].as_matrix()
     transform = np.eye(4)
     transform[:3, :3] = rotation
     return transform
