@@ -49,8 +49,9 @@ def main() -> None:
                                decision_margin=args.decision_margin, track_bin=args.track,
                                refine_edges=args.refine_edges, height_prior=args.height_prior)
     scans = read_dataset_scans(args.data)
+    off_level = []
     if args.frame is not None:
-        scans = [_without_extrinsics(scan, args.frame) for scan in scans]
+        scans, off_level = zip(*[_without_extrinsics(scan, args.frame) for scan in scans])
     print(f"model: {segmenter.info.get('path')} ({segmenter.backend}); data: {args.data} ({len(scans)} scans); "
           f"localize: {segmenter.localize}; decision margin: {segmenter.decision_margin:g}; height prior: "
           f"{segmenter.height_prior:g}; edge points refined: "
@@ -79,10 +80,14 @@ def main() -> None:
     print(f"| **all points** | {total.sum():,} | | {background:.2%} | {workpiece:.2%} | "
           f"**{(background + workpiece) / 2:.2%}** | |")
     print(f"\nmean over scans of the mean IoU: {np.mean(per_scan):.2%}")
+    if off_level:
+        print(f"the calibrated world's up, in the frames read (--frame {args.frame}): "
+              + ", ".join(f"{angle:.2f}" for angle in off_level) + " degrees off their z")
 
 
 def _without_extrinsics(scan, frame: str):
-    """The scan with its points as `--frame camera|level` reads them from its camera's frame."""
+    """(the scan with its points as `--frame camera|level` reads them from its camera's frame, the angle in
+    degrees between the calibrated world's up and the z of that frame)."""
     import dataclasses
 
     from binseg.io.camera import level_transform
@@ -91,10 +96,14 @@ def _without_extrinsics(scan, frame: str):
     cam_from_world = np.linalg.inv(np.asarray(scan.meta["camera"]["T_world_from_cam"], dtype=np.float64))
     flat = scan.points.reshape(-1, 3).astype(np.float64)
     transform = T_UP_FROM_CAM @ cam_from_world
-    up = flat @ transform[:3, :3].T + transform[:3, 3]
+    rotation = transform[:3, :3]                       # world -> the frame read
+    up = flat @ rotation.T + transform[:3, 3]
     if frame == "level":
-        up = up @ level_transform(up)[:3, :3].T
-    return dataclasses.replace(scan, points=up.astype(np.float32).reshape(scan.points.shape))
+        levelling = level_transform(up)[:3, :3]
+        up, rotation = up @ levelling.T, levelling @ rotation
+    world_up = rotation @ np.array([0.0, 0.0, 1.0])
+    angle = float(np.degrees(np.arccos(np.clip(world_up[2], -1.0, 1.0))))
+    return dataclasses.replace(scan, points=up.astype(np.float32).reshape(scan.points.shape)), angle
 
 
 if __name__ == "__main__":
