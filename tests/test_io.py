@@ -479,10 +479,15 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
     assert not looks_like_camera_frame(turned.reshape(60, 80, 3))
     assert not looks_like_camera_frame(depth_to_points(np.full((60, 80), 1.5, np.float32), intrinsics).reshape(60, 80, 3))
     np.save(tmp_path / "cam.npy", cloud)
-    for frame, noted in (("auto", True), ("level", False)):
+    for frame, noted in (("auto", "read as --frame level"), ("world", "as --frame world asks"), ("level", None)):
         assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
                      "--out", str(tmp_path / frame)]) == 0
-        assert ("looks like a camera-frame cloud" in capsys.readouterr().err) == noted
+        err = capsys.readouterr().err
+        assert ("looks like a camera-frame cloud" in err) == (noted is not None) and (noted is None or noted in err)
+    # --frame auto read it as --frame level does: the same frame; world left the floor where the camera is.
+    auto, level, world = (np.load(tmp_path / frame / "frame.npy") for frame in ("auto", "level", "world"))
+    np.testing.assert_array_equal(auto, level)
+    assert not np.array_equal(auto, world)
 
 
 def test_level_transform_takes_the_support_under_a_larger_tilted_face():

@@ -25,14 +25,15 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--frame", choices=FRAMES, default="auto",
                        help="world: z already up; camera: camera-frame cloud looking down (distance becomes "
                             "height); level: a camera-frame cloud from a tilted sensor without extrinsics, turned "
-                            "so that the largest plane facing up (table, floor) is level; auto: camera for depth "
-                            "images without extrinsics (default)")
+                            "so that its table or floor is level; auto: camera for depth images without "
+                            "extrinsics, level for organized clouds in their camera's frame, else world (default)")
     group.add_argument("--depth-scale", type=float, default=0.001, help="metres per count of a 16-bit depth PNG")
 
 
 def load_input_cloud(path: Path, args):
-    """read_cloud with the options of add_input_arguments; an organized cloud read as z up (no extrinsics, --frame
-    auto or world) that is in fact in its camera's frame gets a note on stderr naming the options."""
+    """read_cloud with the options of add_input_arguments. An organized cloud with no extrinsics that is in fact in
+    its camera's frame (io.camera.looks_like_camera_frame) is read as --frame level under --frame auto, and gets a
+    note on stderr either way: read as z up, its floor would be where the camera is."""
     from binseg.io.camera import looks_like_camera_frame
     from binseg.io.clouds import read_cloud
 
@@ -40,9 +41,15 @@ def load_input_cloud(path: Path, args):
                        frame=args.frame, depth_scale=args.depth_scale)
     if args.extrinsics is None and args.frame in ("auto", "world") and cloud.organized_shape is not None \
             and args.intrinsics is None and looks_like_camera_frame(cloud.points.reshape(*cloud.organized_shape, 3)):
-        print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z up; "
-              "give --extrinsics T_world_from_cam, or --frame level (a tilted camera) or --frame camera",
-              file=sys.stderr)
+        if args.frame == "world":
+            print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z "
+                  "up as --frame world asks; give --extrinsics T_world_from_cam, or --frame level (a tilted camera)",
+                  file=sys.stderr)
+        else:
+            print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid): read as --frame "
+                  "level, levelled on its table or floor; give --extrinsics T_world_from_cam, or --frame world to read "
+                  "it as z up", file=sys.stderr)
+            cloud = read_cloud(path, units=args.units, frame="level")
     return cloud
 
 
