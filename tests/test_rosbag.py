@@ -478,3 +478,26 @@ def test_read_clouds_level_turns_a_tilted_cameras_clouds_level_once(tmp_path):
     np.testing.assert_allclose(moved, np.broadcast_to(moved[0], moved.shape), atol=1e-5)
     with pytest.raises(InputError, match="not both"):
         placement_transform(extrinsics=np.eye(4), frame="level")
+
+
+def test_segment_recording_levels_a_tilted_cameras_clouds(tmp_path, rule_model, boxes):
+    """`binseg segment REC --frame level`: clouds of the box scene from a camera tilted 20 degrees (its own frame,
+    no extrinsics) come out labelled as the hand truth, as with the true extrinsics; --frame camera (no levelling)
+    labels the tilted floor's high side workpiece."""
+    from scipy.spatial.transform import Rotation
+
+    from binseg.io.clouds import T_UP_FROM_CAM
+
+    (points, truth), _ = scans(boxes, True)
+    centre = np.nanmean(points.reshape(-1, 3), axis=0)
+    tilted = (points.reshape(-1, 3) - centre) @ Rotation.from_euler("x", 20, degrees=True).as_matrix().T
+    camera = (tilted + [0.0, 0.0, -0.6]) @ T_UP_FROM_CAM[:3, :3].T          # 0.6 m below a camera looking down
+    recording = write_recording(tmp_path / "rec", "mcap", cloud_messages([(camera.reshape(ROWS, COLS, 3), truth)],
+                                                                          PLAIN_F64))
+    labels = {}
+    for frame in ("level", "camera"):
+        assert main(["segment", str(recording), "--model", str(rule_model), "--frame", frame,
+                     "--out", str(tmp_path / frame)]) == 0
+        labels[frame] = np.load(tmp_path / frame / folder_name(0) / "labels.npy")
+    assert np.array_equal(labels["level"], truth)
+    assert (labels["camera"] != truth).mean() > 0.1
