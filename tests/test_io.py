@@ -505,3 +505,27 @@ def test_level_transform_takes_the_support_under_a_larger_tilted_face():
     transform = level_transform(np.concatenate([table, face]) @ camera.T)
     normal = transform[:3, :3] @ camera @ np.array([0.0, 0.0, 1.0])
     assert np.degrees(np.arccos(np.clip(normal[2], -1, 1))) < 0.1
+
+
+def test_binseg_level_writes_extrinsics_that_level_the_cell(tmp_path, capsys):
+    """`binseg level SCAN --out T.json` on a simulated scan from a camera tilted 28 degrees (its own frame): the
+    file is read by --extrinsics, the world's up in the frame it gives is within half a degree of +z, it reports
+    the camera's tilt, and projecting with it works."""
+    pytest.importorskip("pybullet")
+    from binseg.cli import main
+    from binseg.simulation import simulate_scene
+
+    scan = simulate_scene(num_parts=8, workpiece="random", seed=5, resolution=160, scans_per_scene=1, randomize=True,
+                          factors={"tilt_deg": 28.0, "scene_kind": "bin"})[0]
+    world_from_cam = np.asarray(scan.meta["camera"]["T_world_from_cam"])
+    cam_from_world = np.linalg.inv(world_from_cam)
+    flat = scan.points.reshape(-1, 3).astype(np.float64)
+    np.save(tmp_path / "cam.npy", (flat @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]).astype(np.float32)
+            .reshape(scan.points.shape))
+    assert main(["level", str(tmp_path / "cam.npy"), "--out", str(tmp_path / "T.json")]) == 0
+    assert "28." in capsys.readouterr().out
+    levelled = read_extrinsics(tmp_path / "T.json")
+    up = levelled[:3, :3] @ cam_from_world[:3, :3] @ np.array([0.0, 0.0, 1.0])   # the world's up, in the new frame
+    assert np.degrees(np.arccos(np.clip(up[2], -1, 1))) < 0.5
+    assert main(["project", str(tmp_path / "cam.npy"), "--extrinsics", str(tmp_path / "T.json"), "--pixel-size", "5",
+                 "--frame-size", "128", "--out", str(tmp_path / "proj")]) == 0
