@@ -162,6 +162,10 @@ CASES = [
     ("cell-no-empty-scan", "cell --out {out}/cell.json", r"--empty"),
     ("cell-all-nan", "cell --empty {nan_npy} --out {out}/cell.json", r"NaN"),
     ("cell-unknown-suffix", "cell --empty {obj} --out {out}/cell.json", r"unknown point-cloud file type"),
+    ("level-missing-scan", "level {tmp}/missing.ply --out {out}/T.json", r"missing\.ply"),
+    ("level-no-out", "level {nan_npy}", r"--out"),
+    ("level-all-nan", "level {nan_npy} --out {out}/T.json", r"NaN"),
+    ("level-unknown-suffix", "level {obj} --out {out}/T.json", r"unknown point-cloud file type"),
     ("segment-cell-missing", "segment {cloud} --cell {tmp}/none.json --out {out}", r"none\.json"),
     ("segment-cell-not-json", "segment {cloud} --cell {obj} --out {out}", r"cell"),
     # --- pose: CAD files and scans ---------------------------------------------------------------------------
