@@ -501,3 +501,22 @@ def test_segment_recording_levels_a_tilted_cameras_clouds(tmp_path, rule_model, 
         labels[frame] = np.load(tmp_path / frame / folder_name(0) / "labels.npy")
     assert np.array_equal(labels["level"], truth)
     assert (labels["camera"] != truth).mean() > 0.1
+
+
+def test_segment_recording_auto_levels_camera_frame_driver_clouds(tmp_path, rule_model, capsys):
+    """A driver's organized cloud in its camera's frame (a pinhole grid over a floor with a pit), recorded: the
+    default --frame auto reads it as --frame level does (the same labels) and says so."""
+    from binseg.io.camera import Intrinsics, depth_to_points
+
+    rows, cols = np.mgrid[0:40, 0:50]
+    depth = 0.6 + 0.03 * ((rows - 20) ** 2 + (cols - 25) ** 2 < 80)
+    cloud = depth_to_points(depth.astype(np.float32), Intrinsics(fx=60.0, fy=60.0, cx=24.5, cy=19.5)).reshape(40, 50, 3)
+    recording = write_recording(tmp_path / "rec", "mcap", cloud_messages([(cloud, None)], PLAIN_F64))
+    labels, notes = {}, {}
+    for frame in ("auto", "level"):
+        assert main(["segment", str(recording), "--model", str(rule_model), "--frame", frame,
+                     "--out", str(tmp_path / frame)]) == 0
+        notes[frame] = "read as --frame level" in capsys.readouterr().err
+        labels[frame] = np.load(tmp_path / frame / folder_name(0) / "labels.npy")
+    assert notes == {"auto": True, "level": False}
+    assert np.array_equal(labels["auto"], labels["level"]) and labels["auto"].any()

@@ -568,26 +568,6 @@ def _recording_input(args) -> Path | None:
     return check_recording(args.inputs[0])
 
 
-def _recording_levelling(points: np.ndarray, transform, frame: str, recording: Path):
-    """The transform that levels a recording's clouds, from its first cloud (as placed by `transform`), or None to
-    keep `transform`: under --frame level always; under --frame auto when the cloud is organized and in its camera's
-    frame (io.camera.looks_like_camera_frame), which is then said on stderr, as for files."""
-    import sys
-
-    from binseg.io.camera import level_transform, looks_like_camera_frame
-    from binseg.io.clouds import T_UP_FROM_CAM
-
-    if frame == "level":
-        return level_transform(points) @ transform
-    if points.ndim == 3 and looks_like_camera_frame(points):
-        print(f"note: {recording}: its clouds look like camera-frame clouds (x/z and y/z follow the pixel grid): read "
-              "as --frame level, levelled on the first one's table or floor; give --extrinsics T_world_from_cam, or "
-              "--frame world to read them as z up", file=sys.stderr)
-        flipped = points.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T
-        return level_transform(flipped) @ T_UP_FROM_CAM
-    return None
-
-
 def segment_recording(segmenter: Segmenter, recording: Path, out: Path, args) -> int:
     """`binseg segment RECORDING [--topic T] --out DIR [--write-bag OUT.mcap]`: every PointCloud2 message of the
     topic is segmented as a file is (--units, --extrinsics, --frame, --roi, --cell apply) into out/<index_stamp>/,
@@ -628,8 +608,13 @@ def segment_recording(segmenter: Segmenter, recording: Path, out: Path, args) ->
                 cloud = rosbag.message_to_cloud(recorded, units=args.units, extrinsics=transform)
                 if level_pending:
                     level_pending = False
-                    levelled = _recording_levelling(cloud.points, transform, args.frame, recording)
+                    levelled = rosbag.first_cloud_levelling(cloud.points, transform, args.frame)
                     if levelled is not None:
+                        if args.frame == "auto":
+                            print(f"note: {recording}: its clouds look like camera-frame clouds (x/z and y/z follow "
+                                  "the pixel grid): read as --frame level, levelled on the first one's table or floor; "
+                                  "give --extrinsics T_world_from_cam, or --frame world to read them as z up",
+                                  file=sys.stderr)
                         transform = levelled
                         cloud = rosbag.message_to_cloud(recorded, units=args.units, extrinsics=transform)
                 report, labels = _segment_points(segmenter, cloud.points, out / recorded.name, read_start,

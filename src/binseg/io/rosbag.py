@@ -424,16 +424,29 @@ def read_clouds(path: str | os.PathLike, topic: str | None = None, *, units: str
     Yields RecordedCloud (index, topic, stamp_ns, log_time_ns, frame_id, points, message) in recording order;
     raises InputError at the first message that cannot be read or decoded.
     """
-    from binseg.io.camera import level_transform
-
     transform = placement_transform(extrinsics=extrinsics, frame=frame)  # read and checked once
     to_level = frame == "level" and extrinsics is None
     for recorded in read_messages(path, topic):
         if to_level:
-            # Levelled once, on the first cloud: a cell's camera stays put, and each search costs tens of ms.
-            transform = level_transform(message_to_cloud(recorded, units=units, extrinsics=transform).points) @ transform
+            transform = first_cloud_levelling(message_to_cloud(recorded, units=units, extrinsics=transform).points,
+                                              transform, frame)
             to_level = False
         yield message_to_cloud(recorded, units=units, extrinsics=transform)
+
+
+def first_cloud_levelling(points: np.ndarray, transform, frame: str):
+    """The transform that levels a recording's clouds, found once on its first cloud (a cell's camera stays put,
+    and each search costs tens of ms), or None to keep `transform`. points : the first cloud as `transform` placed
+    it. frame "level": levelled (camera.level_transform) on top of the flip; "auto": the same, from the camera's own
+    frame, when the cloud is organized and in it (camera.looks_like_camera_frame); else None."""
+    from binseg.io.camera import level_transform, looks_like_camera_frame
+    from binseg.io.clouds import T_UP_FROM_CAM
+
+    if frame == "level":
+        return level_transform(points) @ transform
+    if frame == "auto" and transform is None and points.ndim == 3 and looks_like_camera_frame(points):
+        return level_transform(points.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T) @ T_UP_FROM_CAM
+    return None
 
 
 # --- labelled clouds -> a ROS 2 MCAP file ---------------------------------------------------------------------
