@@ -267,15 +267,16 @@ def looks_like_camera_frame(points: np.ndarray, *, min_depth_spread: float = 0.0
     at least min_depth_spread metres. Any other frame (z up, turned or moved) breaks the ratios wherever the depth
     varies; an undistorted lens model may break them too (then this says False).
     tolerance : largest residual of the ratios' least-squares lines (dimensionless)."""
-    points = np.asarray(points, dtype=np.float64)
+    points = np.asarray(points)
     if points.ndim != 3 or points.shape[2] != 3 or min(points.shape[:2]) < 4:
         return False
     stride = max(1, int(np.sqrt(points.shape[0] * points.shape[1] / 20_000)))  # ~20k pixels tell as much as all
-    rows, cols = np.nonzero(np.isfinite(points[::stride, ::stride]).all(axis=2))
-    rows, cols = rows * stride, cols * stride
+    sampled = np.asarray(points[::stride, ::stride], dtype=np.float64)
+    rows, cols = np.nonzero(np.isfinite(sampled).all(axis=2))
     if len(rows) < 100:
         return False
-    xyz = points[rows, cols]
+    xyz = sampled[rows, cols]
+    rows, cols = rows * stride, cols * stride
     if (xyz[:, 2] <= 0).mean() > 0.001 or np.ptp(xyz[:, 2]) < min_depth_spread:
         return False
     front = xyz[:, 2] > 0
