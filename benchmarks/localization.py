@@ -2,7 +2,7 @@
 randomized simulated scans.
 
     PYTHONPATH=src python benchmarks/localization.py [--scenes 30] [--sim 40 [--sim-cache DIR] [--sim-seed S]
-        [--sim-resolution 320] [--frame-tilt DEG]] [--no-timing] [--reference OLD_BIN_PY]
+        [--sim-resolution 320] [--frame-tilt DEG] [--close-view]] [--no-timing] [--reference OLD_BIN_PY]
 
 Accuracy: floor plane within 1 degree and 5 mm (over the rim outline), interior outline (rim level)
 within 1 cm (symmetric Hausdorff distance to the truth), and the right kind (bin / flat surface; a flat
@@ -14,6 +14,7 @@ standing over it can be placed by no detection); the whole-rim distance is print
   (--sim-resolution) 4 scans a scene from two cameras per fill level, scene seeds SIM_SEED + s), judged against the
   "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns.
 --frame-tilt DEG: the simulated scans and their truth turned DEG off level first (scenes.tilted_frame).
+--close-view: the simulated scans from cameras closer than the whole rim needs (randomize.FACTORS["close_view"]).
 --reference FILE: another version of binseg/localization/bin.py (e.g. `git show main:src/binseg/localization/bin.py
   > /tmp/bin_main.py`), timed beside the current detect_bin on the same clouds (alternating, medians and their
   ratio) and judged on the same scenes: before/after in one run."""
@@ -98,22 +99,26 @@ def seen_rim_distance(polygon: np.ndarray, truth: dict, points: np.ndarray, *, s
     return distance, float(seen.mean())
 
 
-def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTION, first_seed: int = SIM_SEED):
-    """Yield (name, points (H, W, 3), truth dict, factors dict) for num randomized simulated scans."""
+def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTION, first_seed: int = SIM_SEED,
+                    factors: dict | None = None):
+    """Yield (name, points (H, W, 3), truth dict, factors dict) for num randomized simulated scans (factors: fixed
+    randomizer factors, e.g. {"close_view": True})."""
     from binseg.simulation import simulate_scene
     from binseg.simulation.truth import read_bin_truth
 
     num_scenes = -(-num // SIM_SCANS_PER_SCENE)
     count = 0
     for scene in range(num_scenes):
-        path = None if cache is None else cache / f"scene_{first_seed + scene}_{resolution}.npz"
+        suffix = "".join(f"_{key}-{value}" for key, value in sorted((factors or {}).items()))
+        path = None if cache is None else cache / f"scene_{first_seed + scene}_{resolution}{suffix}.npz"
         if path is not None and path.exists():
             with np.load(path) as stored:
                 clouds = list(stored["points"])
             records = json.loads(path.with_suffix(".json").read_text())
         else:
             scans = simulate_scene(workpiece="random", seed=first_seed + scene, resolution=resolution,
-                                   scans_per_scene=SIM_SCANS_PER_SCENE, views_per_fill=2, randomize=True)
+                                   scans_per_scene=SIM_SCANS_PER_SCENE, views_per_fill=2, randomize=True,
+                                   factors=factors)
             clouds = [scan.points for scan in scans]
             records = [{"bin_truth": scan.meta["bin_truth"], "factors": scan.meta.get("factors", {})} for scan in scans]
             if path is not None:
@@ -223,6 +228,9 @@ def main() -> None:
     parser.add_argument("--sim-resolution", type=int, default=SIM_RESOLUTION)
     parser.add_argument("--sim-seed", type=int, default=SIM_SEED,
                         help="first scene seed (the benchmark set is SIM_SEED; develop on others)")
+    parser.add_argument("--close-view", action="store_true",
+                        help="simulate the scans with the randomizer's close_view factor: the bin fills the view and "
+                             "its rim leaves it, as in a close-up cell")
     parser.add_argument("--frame-tilt", type=float, default=0.0, metavar="DEG",
                         help="judge the simulated scans in a world frame this far off level (each scan about its own "
                              "horizontal axis; see binseg.localization.scenes.tilted_frame)")
@@ -262,7 +270,8 @@ def main() -> None:
         passed, passed_strict, times, reasons, by_confidence = 0, 0, [], {}, []
         reference_passed, reference_times = 0, []
         for number, (name, points, truth, factors) in enumerate(
-                simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed)):
+                simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed,
+                                {"close_view": True} if args.close_view else None)):
             if args.frame_tilt:
                 points, truth = tilted_frame(points, truth, args.frame_tilt, seed=args.sim_seed * 1000 + number)
             start = time.perf_counter()

@@ -344,3 +344,19 @@ def test_randomize_defaults_to_8_scans_per_scene(tmp_path):
     assert main(["simulate", "--out", str(tmp_path / "three"), "--scans", "1", "--randomize", "--workpiece", "washer",
                  "--parts", "1", "--resolution", "16", "--no-pictures", "--scans-per-scene", "3"]) == 0
     assert layout.read_dataset_info(tmp_path / "three")["simulation"]["scans_per_scene"] == 3
+
+
+def test_close_view_moves_the_camera_in_and_draws_nothing():
+    """close_view is never drawn (fixed to no, the camera is the default one) and, fixed to yes, puts
+    the camera at 45-80 % of the distance the whole rim needs (the least the drawn range allows), recorded."""
+    for seed in range(6):
+        plan = plan_scene(seed=seed, fixed={"scene_kind": "bin"})
+        low = plan.standoff_range[0]
+        near = plan.sensor.working_range[0]
+        default, view = draw_view(plan, seed=seed, scan_index=0, resolution=64)
+        again, _ = draw_view(plan, seed=seed, scan_index=0, resolution=64, fixed={"close_view": False})
+        np.testing.assert_array_equal(default.T_world_from_cam, again.T_world_from_cam)
+        _, close = draw_view(plan, seed=seed, scan_index=0, resolution=64, fixed={"close_view": True})
+        assert view["close_view"] is False and close["close_view"] is True
+        assert max(near + 0.01, 0.45 * low) - 1e-6 <= close["standoff"] <= max(near + 0.02, 0.8 * low) + 1e-6
+        assert close["standoff"] < view["standoff"]

@@ -85,6 +85,9 @@ FACTORS = {
                            "aim point off the bin centre (bin x), m", per_scan=True),
     "aim_offset_y": Factor("float", (-2.0, 2.0), "+-25 % of the bin's half width",
                            "aim point off the bin centre (bin y), m", per_scan=True),
+    "close_view": Factor("bool", (False, True), "no (never drawn)",
+                         "the camera 45-80 % of the distance the whole rim needs: the bin fills the view and its rim "
+                         "leaves it, as in a close-up cell", per_scan=True),
 }
 SCENE_FACTORS = tuple(name for name, factor in FACTORS.items() if not factor.per_scan)
 VIEW_FACTORS = tuple(name for name, factor in FACTORS.items() if factor.per_scan)
@@ -412,7 +415,10 @@ def draw_view(plan: ScenePlan, *, seed: int, scan_index: int, resolution: int, f
     best = None
     for _ in range(tries):
         pick = _Picker(fixed)
-        standoff = pick("standoff", rng.uniform(low, high))
+        # Never drawn, so that the draws of every other factor stay as they were; a fixed value only moves the camera in.
+        close = pick("close_view", False)
+        standoff = pick("standoff", rng.uniform(max(near + 0.01, 0.45 * low), max(near + 0.02, 0.8 * low)) if close
+                        else rng.uniform(low, high))
         tilt = pick("tilt_deg", rng.uniform(0.0, 30.0))
         azimuth = pick("azimuth_deg", rng.uniform(-180.0, 180.0))
         roll = pick("roll_deg", rng.uniform(-180.0, 180.0))
@@ -434,6 +440,6 @@ def draw_view(plan: ScenePlan, *, seed: int, scan_index: int, resolution: int, f
         clear = all(not ((camera.position >= lo) & (camera.position <= hi)).all() for lo, hi in plan.avoid_boxes)
         best = (camera, {**pick.values, "principal_offset_px": [round(float(v), 4) for v in principal],
                          "bin_rim_in_view": in_view})
-        if in_view and in_range and clear:
+        if (in_view or close) and in_range and clear:
             break
     return best
