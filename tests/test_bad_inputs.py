@@ -304,3 +304,15 @@ def test_the_table_covers_every_subcommand():
     covered = {shlex.split(command)[0] for _, command, _ in CASES}
     assert set(subparsers.choices) <= covered, set(subparsers.choices) - covered
     assert len(CASES) >= 60 and len({case_id for case_id, _, _ in CASES}) == len(CASES)
+
+
+def test_every_subcommand_prints_its_help(capsys):
+    """`binseg SUB --help` exits 0 for every subcommand (a stray % in a help text makes argparse raise instead)."""
+    from binseg.cli import build_parser
+
+    subparsers = next(action for action in build_parser()._actions if action.dest == "command")
+    for name in subparsers.choices:
+        with pytest.raises(SystemExit) as exit_:
+            main([name, "--help"])
+        assert exit_.value.code == 0, name
+        assert f"binseg {name}" in capsys.readouterr().out

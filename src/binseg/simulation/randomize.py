@@ -86,7 +86,7 @@ FACTORS = {
     "aim_offset_y": Factor("float", (-2.0, 2.0), "+-25 % of the bin's half width",
                            "aim point off the bin centre (bin y), m", per_scan=True),
     "close_view": Factor("bool", (False, True), "no (never drawn)",
-                         "the camera 45-80 % of the distance the whole rim needs: the bin fills the view and its rim "
+                         "the camera at 0.45-0.8 times the distance the whole rim needs: the bin fills the view and its rim "
                          "leaves it, as in a close-up cell", per_scan=True),
 }
 SCENE_FACTORS = tuple(name for name, factor in FACTORS.items() if not factor.per_scan)
