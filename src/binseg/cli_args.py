@@ -9,6 +9,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from binseg._checks import InputError
 from binseg.io.clouds import CLOUD_SUFFIXES, FRAMES, UNITS
 
@@ -34,22 +36,28 @@ def load_input_cloud(path: Path, args):
     """read_cloud with the options of add_input_arguments. An organized cloud with no extrinsics that is in fact in
     its camera's frame (io.camera.looks_like_camera_frame) is read as --frame level under --frame auto, and gets a
     note on stderr either way: read as z up, its floor would be where the camera is."""
-    from binseg.io.camera import looks_like_camera_frame
+    from binseg.io.camera import camera_frame_levelling, looks_like_camera_frame
     from binseg.io.clouds import read_cloud
+    from binseg.types import PointCloud
 
     cloud = read_cloud(path, intrinsics=args.intrinsics, extrinsics=args.extrinsics, units=args.units,
                        frame=args.frame, depth_scale=args.depth_scale)
-    if args.extrinsics is None and args.frame in ("auto", "world") and cloud.organized_shape is not None \
-            and args.intrinsics is None and looks_like_camera_frame(cloud.points.reshape(*cloud.organized_shape, 3)):
-        if args.frame == "world":
-            print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z "
-                  "up as --frame world asks; give --extrinsics T_world_from_cam, or --frame level (a tilted camera)",
-                  file=sys.stderr)
-        else:
+    if args.extrinsics is not None or args.intrinsics is not None or cloud.organized_shape is None:
+        return cloud
+    organized = cloud.points.reshape(*cloud.organized_shape, 3)
+    if args.frame == "world" and looks_like_camera_frame(organized):
+        print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z "
+              "up as --frame world asks; give --extrinsics T_world_from_cam, or --frame level (a tilted camera)",
+              file=sys.stderr)
+    elif args.frame == "auto":  # read as given (z up): the points are still the camera's own
+        transform = camera_frame_levelling(organized)
+        if transform is not None:
             print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid): read as --frame "
                   "level, levelled on its table or floor; give --extrinsics T_world_from_cam, or --frame world to read "
                   "it as z up", file=sys.stderr)
-            cloud = read_cloud(path, units=args.units, frame="level")
+            points = cloud.points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+            cloud = PointCloud(points=points.astype(np.float32), organized_shape=cloud.organized_shape,
+                               labels=cloud.labels)
     return cloud
 
 

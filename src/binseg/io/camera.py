@@ -261,6 +261,18 @@ def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_
     return transform
 
 
+def camera_frame_levelling(points: np.ndarray) -> np.ndarray | None:
+    """(4, 4) camera-to-world transform for an organized (H, W, 3) cloud that is in its camera's frame
+    (looks_like_camera_frame): flipped z up (clouds.T_UP_FROM_CAM), then levelled (level_transform); None for any
+    other cloud. What --frame auto does with such a cloud."""
+    from binseg.io.clouds import T_UP_FROM_CAM
+
+    points = np.asarray(points)
+    if points.ndim != 3 or not looks_like_camera_frame(points):
+        return None
+    return level_transform(points.reshape(-1, 3).astype(np.float64) @ T_UP_FROM_CAM[:3, :3].T) @ T_UP_FROM_CAM
+
+
 def looks_like_camera_frame(points: np.ndarray, *, min_depth_spread: float = 0.02, tolerance: float = 1e-4) -> bool:
     """Whether an organized (H, W, 3) cloud is in its camera's optical frame: every point in front of the camera
     (z > 0), with x / z linear in the column and y / z linear in the row (the pinhole model), over a depth spread of

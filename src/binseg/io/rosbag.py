@@ -439,13 +439,12 @@ def first_cloud_levelling(points: np.ndarray, transform, frame: str):
     and each search costs tens of ms), or None to keep `transform`. points : the first cloud as `transform` placed
     it. frame "level": levelled (camera.level_transform) on top of the flip; "auto": the same, from the camera's own
     frame, when the cloud is organized and in it (camera.looks_like_camera_frame); else None."""
-    from binseg.io.camera import level_transform, looks_like_camera_frame
-    from binseg.io.clouds import T_UP_FROM_CAM
+    from binseg.io.camera import camera_frame_levelling, level_transform
 
     if frame == "level":
         return level_transform(points) @ transform
-    if frame == "auto" and transform is None and points.ndim == 3 and looks_like_camera_frame(points):
-        return level_transform(points.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T) @ T_UP_FROM_CAM
+    if frame == "auto" and transform is None:
+        return camera_frame_levelling(points)
     return None
 
 
