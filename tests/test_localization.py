@@ -676,3 +676,33 @@ def test_patch_floor_level_finds_the_floor_under_a_layer_of_plates(seed):
     assert abs(_patch_floor_level(np.concatenate([points, support]), level, 0.02)) < 0.001
     # Too few points for five full patches: no level.
     assert _patch_floor_level(points[:30], level, 0.02) is None
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_tray_whose_rim_corner_is_unseen_over_decimetres_is_a_bin(seed):
+    """A sensor's near range cuts the rim nearest the camera, and the support beyond lies in its shadow: 15 cm
+    unseen across a 5 cm tray's corner. The nearest heights (floor inside, support outside) drained the tray:
+    a flat surface. The second try fills the patch at its border's highest height (the rim's) and finds it."""
+    scene = ToteScene(depth=0.05, draft_deg=0.0, num_parts=4, hole_fraction=0.0, seed=seed, spacing=0.004)
+    points = make_tote_scene(scene)
+    truth = bin_truth(scene)
+    half_x, half_y = scene.inner_half_xy
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    corner = (x > 0.1) & (y < 0.0) & (x < half_x + 0.15) & (y > -half_y - 0.15)
+    points[corner & ((z > truth["floor_z"] + 0.01) | (x > half_x) | (y < -half_y))] = np.nan
+    _check_against_truth(detect_bin(points), scene)
+
+
+def test_fill_missing_highest_fills_each_wide_patch_at_its_borders_highest_height():
+    from binseg.localization.bin import _fill_missing
+
+    top = np.full((9, 12), 0.1)
+    top[:, 6:] = 0.3                       # a wall to the right
+    top[2:7, 2:9] = np.nan                 # a patch wider than the growth, bordering both
+    top[0, 0] = np.nan                     # a cell the growth fills
+    exits = np.zeros(top.shape, dtype=bool)
+    nearest = _fill_missing(top, exits, steps=1, fill_all=True)
+    highest = _fill_missing(top, exits, steps=1, fill_all="highest")
+    assert nearest[4, 3] == pytest.approx(0.1) and nearest[4, 7] == pytest.approx(0.3)
+    assert np.allclose(highest[3:6, 3:8], 0.3)         # the core: the border's highest, 0.3
+    assert highest[0, 0] == pytest.approx(0.1) and np.isfinite(highest).all()

@@ -45,8 +45,9 @@ MAX_PLANES = 10
 #: pockets that heaped parts split off a bin's opening join it (_enclosed_pockets); 4: the support under a wall is
 #: looked for below the basin's contents (not the rim top beside it); 5: a rounded rectangle fitted to the rim edges
 #: replaces the outline where it explains them (_boxy_outline); 6: the floor's level from its lowest layer of
-#: patch medians (_patch_floor_level).
-DETECTION_VERSION = 6
+#: patch medians (_patch_floor_level); 7: a second try where the first finds no bin or an unsure one, with wide
+#: unseen patches at their border's highest height (SECOND_TRY_CONFIDENCE).
+DETECTION_VERSION = 7
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -443,7 +444,7 @@ def _hull_mask(mask: np.ndarray) -> np.ndarray:
     return out.astype(bool) | mask
 
 
-def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: bool = False) -> np.ndarray:
+def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: bool | str = False) -> np.ndarray:
     """top with each cell without data (not an exit) given the highest height around it, grown in from
     the measured cells `steps` times: a shadow beside a wall or a dropout on a rim takes the wall's height,
     a blotch on a floor the floor's. Cells still without data after that stay NaN, or with fill_all take
@@ -463,7 +464,16 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: b
         height = np.where(missing & np.isfinite(grown), grown, height)
     known = np.isfinite(height)
     rest = ~known & ~exits
-    if fill_all and rest.any() and known.any():
+    if fill_all == "highest" and rest.any() and known.any():
+        # Each wide unseen patch at the highest height on its border: a rim nearer than the sensor's near range
+        # is unseen over decimetres, and its nearest heights (floor and support) would let the water out.
+        num, patches = cv2.connectedComponents(rest.view(np.uint8), connectivity=8)
+        border_label = cv2.dilate(patches.astype(np.float32), _SQUARE).astype(np.int32)
+        on_border = known & (border_label > 0)
+        value = np.full(num, np.nan, dtype=np.float32)
+        np.fmax.at(value, border_label[on_border], height[on_border])
+        height[rest] = value[patches[rest]]
+    elif fill_all and rest.any() and known.any():
         # Each source (known) cell gets its own label; every other cell the label of its nearest source.
         _, labels = cv2.distanceTransformWithLabels((~known).view(np.uint8), cv2.DIST_L2, 5,
                                                     labelType=cv2.DIST_LABEL_PIXEL)
@@ -600,7 +610,8 @@ def _basin_floor(image: _HeightImage, region: np.ndarray, is_flat: np.ndarray, *
 
 
 def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, centre: np.ndarray, *,
-                tolerance: float, level: float, min_area: float, min_cells: int, seed: int) -> list[_Candidate]:
+                tolerance: float, level: float, min_area: float, min_cells: int, seed: int,
+                unseen_fill: bool | str = True) -> list[_Candidate]:
     """Bin interiors: basins at least `level` deep (below the height at which water poured into them
     would spill out, see _spill_heights) holding min_cells flat cells on their lowest plane (the
     floor), min_area, at most MAX_BELOW_SHARE of their cells below that floor, and measured wall on at
@@ -618,7 +629,7 @@ def _candidates(image: _HeightImage, is_flat: np.ndarray, outside: np.ndarray, c
     # measured cells: beyond the field of view or the working range); what lies between measured cells is
     # unknown, and unknown is taken as no lower than around it.
     fill_steps = max(3, int(np.ceil(0.05 / pixel)))
-    filled = _fill_missing(image.top, outside, steps=fill_steps, fill_all=True)
+    filled = _fill_missing(image.top, outside, steps=fill_steps, fill_all=unseen_fill)
     spill = _pooled_spill_heights(filled, outside | ~np.isfinite(filled))
     with np.errstate(invalid="ignore"):
         water = np.where(np.isfinite(filled), spill - filled, 0.0)
@@ -1551,6 +1562,11 @@ def _fit_rounded_rectangle(params: np.ndarray, xy: np.ndarray, *, scale: float, 
 
 # --- detection ------------------------------------------------------------------------------------------
 
+#: A first detection less sure than this (or none) is tried again with wide unseen patches filled at their
+#: border's highest height (_fill_missing's "highest"), and the second taken when it is surer and at least this sure.
+SECOND_TRY_CONFIDENCE = 0.5
+
+
 def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_tolerance: float = 0.005,
                min_wall_height: float = 0.025, min_area: float = 0.01, rim_margin: float = 0.006,
                roi_margin: float = 0.02, max_points: int = MAX_DETECTION_POINTS, seed: int = 0) -> BinDetection:
@@ -1600,11 +1616,21 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                              min_area=min_area, min_cells=min_cells, seed=seed)
     timings["candidates"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     num_planes = 0
+    detection = None
     if candidates:
         best = _choose(candidates, grid)
         detection = _bin_detection(points, image, best, is_flat, tolerance=tolerance, level=level, noise=noise,
                                    rim_margin=rim_margin, roi_margin=roi_margin, min_cells=min_cells, seed=seed)
-    else:
+    if detection is None or detection.confidence < SECOND_TRY_CONFIDENCE:
+        second = _candidates(image, is_flat, outside, centre, tolerance=tolerance, level=level, min_area=min_area,
+                             min_cells=min_cells, seed=seed, unseen_fill="highest")
+        if second:
+            retry = _bin_detection(points, image, _choose(second, grid), is_flat, tolerance=tolerance, level=level,
+                                   noise=noise, rim_margin=rim_margin, roi_margin=roi_margin, min_cells=min_cells,
+                                   seed=seed)
+            if retry.confidence >= SECOND_TRY_CONFIDENCE and (detection is None or retry.confidence > detection.confidence):
+                detection, candidates = retry, second
+    if detection is None:
         # No bin: the work surface is an upward plane (RANSAC among the flat cells; walls and part
         # edges would only slow it down and never give one).
         x, y = grid.cell_centres()
