@@ -15,6 +15,7 @@ standing over it can be placed by no detection); the whole-rim distance is print
   "bin_truth" each scan records. --sim-cache keeps them (npz + json per scan) for reruns.
 --frame-tilt DEG: the simulated scans and their truth turned DEG off level first (scenes.tilted_frame).
 --close-view: the simulated scans from cameras closer than the whole rim needs (randomize.FACTORS["close_view"]).
+--sim-parts N: N parts in each simulated bin when full (default: drawn per scene), e.g. 130 for bins heaped to the rim.
 --reference FILE: another version of binseg/localization/bin.py (e.g. `git show main:src/binseg/localization/bin.py
   > /tmp/bin_main.py`), timed beside the current detect_bin on the same clouds (alternating, medians and their
   ratio) and judged on the same scenes: before/after in one run."""
@@ -100,7 +101,7 @@ def seen_rim_distance(polygon: np.ndarray, truth: dict, points: np.ndarray, *, s
 
 
 def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTION, first_seed: int = SIM_SEED,
-                    factors: dict | None = None):
+                    factors: dict | None = None, num_parts: int | None = None):
     """Yield (name, points (H, W, 3), truth dict, factors dict) for num randomized simulated scans (factors: fixed
     randomizer factors, e.g. {"close_view": True})."""
     from binseg.simulation import simulate_scene
@@ -110,6 +111,7 @@ def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTI
     count = 0
     for scene in range(num_scenes):
         suffix = "".join(f"_{key}-{value}" for key, value in sorted((factors or {}).items()))
+        suffix += "" if num_parts is None else f"_parts-{num_parts}"
         path = None if cache is None else cache / f"scene_{first_seed + scene}_{resolution}{suffix}.npz"
         if path is not None and path.exists():
             with np.load(path) as stored:
@@ -118,7 +120,7 @@ def simulated_scans(num: int, cache: Path | None, resolution: int = SIM_RESOLUTI
         else:
             scans = simulate_scene(workpiece="random", seed=first_seed + scene, resolution=resolution,
                                    scans_per_scene=SIM_SCANS_PER_SCENE, views_per_fill=2, randomize=True,
-                                   factors=factors)
+                                   factors=factors, num_parts=num_parts)
             clouds = [scan.points for scan in scans]
             records = [{"bin_truth": scan.meta["bin_truth"], "factors": scan.meta.get("factors", {})} for scan in scans]
             if path is not None:
@@ -231,6 +233,9 @@ def main() -> None:
     parser.add_argument("--close-view", action="store_true",
                         help="simulate the scans with the randomizer's close_view factor: the bin fills the view and "
                              "its rim leaves it, as in a close-up cell")
+    parser.add_argument("--sim-parts", type=int, default=None, metavar="N",
+                        help="parts in each simulated bin when full (default: drawn per scene; 130 heaps most bins to "
+                             "the rim)")
     parser.add_argument("--frame-tilt", type=float, default=0.0, metavar="DEG",
                         help="judge the simulated scans in a world frame this far off level (each scan about its own "
                              "horizontal axis; see binseg.localization.scenes.tilted_frame)")
@@ -271,7 +276,7 @@ def main() -> None:
         reference_passed, reference_times = 0, []
         for number, (name, points, truth, factors) in enumerate(
                 simulated_scans(args.sim, args.sim_cache, args.sim_resolution, args.sim_seed,
-                                {"close_view": True} if args.close_view else None)):
+                                {"close_view": True} if args.close_view else None, args.sim_parts)):
             if args.frame_tilt:
                 points, truth = tilted_frame(points, truth, args.frame_tilt, seed=args.sim_seed * 1000 + number)
             start = time.perf_counter()
