@@ -690,7 +690,10 @@ def test_a_tray_whose_rim_corner_is_unseen_over_decimetres_is_a_bin(seed):
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     corner = (x > 0.1) & (y < 0.0) & (x < half_x + 0.15) & (y > -half_y - 0.15)
     points[corner & ((z > truth["floor_z"] + 0.01) | (x > half_x) | (y < -half_y))] = np.nan
-    _check_against_truth(detect_bin(points), scene)
+    detection = detect_bin(points)
+    _check_against_truth(detection, scene)
+    assert detection.diagnostics["second_try"]
+    assert not detect_bin(make_tote_scene(scene)).diagnostics["second_try"]   # the whole tray: found at once
 
 
 def test_fill_missing_highest_fills_each_wide_patch_at_its_borders_highest_height():

@@ -448,7 +448,8 @@ def _fill_missing(top: np.ndarray, exits: np.ndarray, *, steps: int, fill_all: b
     """top with each cell without data (not an exit) given the highest height around it, grown in from
     the measured cells `steps` times: a shadow beside a wall or a dropout on a rim takes the wall's height,
     a blotch on a floor the floor's. Cells still without data after that stay NaN, or with fill_all take
-    the height of the nearest cell filled (one distance transform instead of many more steps)."""
+    the height of the nearest cell filled (one distance transform instead of many more steps), or with
+    fill_all="highest" the highest height on the border of their patch (detect_bin's second try)."""
     height = np.where(exits, np.nan, top).astype(np.float32)
     kernels = compiled_kernels()
     if kernels is not None:
@@ -1616,7 +1617,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                              min_area=min_area, min_cells=min_cells, seed=seed)
     timings["candidates"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     num_planes = 0
-    detection = None
+    detection, second_try = None, False
     if candidates:
         best = _choose(candidates, grid)
         detection = _bin_detection(points, image, best, is_flat, tolerance=tolerance, level=level, noise=noise,
@@ -1629,7 +1630,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
                                    noise=noise, rim_margin=rim_margin, roi_margin=roi_margin, min_cells=min_cells,
                                    seed=seed)
             if retry.confidence >= SECOND_TRY_CONFIDENCE and (detection is None or retry.confidence > detection.confidence):
-                detection, candidates = retry, second
+                detection, candidates, second_try = retry, second, True
     if detection is None:
         # No bin: the work surface is an upward plane (RANSAC among the flat cells; walls and part
         # edges would only slow it down and never give one).
@@ -1645,7 +1646,7 @@ def detect_bin(points: np.ndarray, *, min_pixel_size: float = 0.004, plane_toler
     timings["outline"] = (time.perf_counter() - start) * 1e3 - sum(timings.values())
     diagnostics = {**detection.diagnostics, "num_points_used": int(len(sample)), "pixel_size": pixel,
                    "noise": round(noise, 5), "extent": [round(v, 4) for v in (x_min, x_max, y_min, y_max)],
-                   "num_planes": num_planes, "num_bin_candidates": len(candidates),
+                   "num_planes": num_planes, "num_bin_candidates": len(candidates), "second_try": second_try,
                    "view_centre": [round(float(v), 4) for v in centre],
                    "timings_ms": {k: round(v, 3) for k, v in timings.items()}}
     object.__setattr__(detection, "diagnostics", diagnostics)
