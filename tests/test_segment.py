@@ -505,3 +505,30 @@ def test_a_floor_input_model_sees_heights_above_the_located_floor_with_or_withou
     lifted = points + np.float32([0, 0, 0.7])
     Segmenter(record, config, info={}, backend="torch", localize=True).segment(lifted)
     np.testing.assert_allclose(inputs[-1], inputs[0], atol=2e-3)
+
+
+def test_segment_notes_a_scan_with_no_bin_or_an_unsure_one_and_names_binseg_cell(tmp_path, tiny_model, capsys):
+    from binseg.localization.scenes import ToteScene, make_tote_scene
+    from binseg.segment import UNSURE_CONFIDENCE, detection_note
+
+    flat = make_tote_scene(ToteScene(has_bin=False, num_parts=8, table_half_xy=(0.4, 0.3), spacing=0.006, seed=5))
+    tote = make_tote_scene(ToteScene(num_parts=4, spacing=0.006, hole_fraction=0.0, seed=3))
+    np.save(tmp_path / "flat.npy", flat)
+    np.save(tmp_path / "tote.npy", tote)
+    assert main(["segment", str(tmp_path / "flat.npy"), "--model", str(tiny_model), "--localize",
+                 "--out", str(tmp_path / "f")]) == 0
+    err = capsys.readouterr().err
+    assert "no bin found" in err and "binseg cell --empty" in err and "--cell cell.json" in err
+    assert main(["segment", str(tmp_path / "tote.npy"), "--model", str(tiny_model), "--localize",
+                 "--out", str(tmp_path / "t")]) == 0
+    report = json.loads((tmp_path / "t" / "report.json").read_text())
+    assert report["bin"]["confidence"] >= UNSURE_CONFIDENCE and "note" not in capsys.readouterr().err
+    # Not localizing, the command has nothing to say of the bin.
+    assert main(["segment", str(tmp_path / "flat.npy"), "--model", str(tiny_model), "--no-localize",
+                 "--out", str(tmp_path / "n")]) == 0
+    assert "note" not in capsys.readouterr().err
+    # An unsure detection is noted with its confidence; a cell's or a tracked bin's is not.
+    unsure = dict(report, bin=dict(report["bin"], confidence=0.23))
+    assert "unsure (confidence 0.23)" in detection_note(unsure)
+    assert detection_note(dict(report, bin=dict(unsure["bin"], source="cell"))) is None
+    assert detection_note(dict(report, bin=dict(unsure["bin"], source="tracked"))) is None

@@ -527,9 +527,11 @@ def _run_segment(args) -> int:
                                grow_frame=grow_frame_from_args(args), height_prior=args.height_prior)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
+    # The bin is located in each scan (not given as a cell or a roi, nor tracked away): say when it is unsure.
+    localized = segmenter.localize and segmenter.cell is None and args.roi is None
     if len(files) == 1:  # one scan: its error is the command's error (exit 2, nothing written)
         report = segment_file(segmenter, files[0], args.out, args)
-        _print_summary(files[0], args.out, report)
+        _print_summary(files[0], args.out, report, localized=localized)
         return 0
     names = [f.stem for f in files]
     if len(set(names)) != len(names):
@@ -542,7 +544,7 @@ def _run_segment(args) -> int:
             failed.append(path)
             print(f"binseg segment: error: {path}: {error}", file=sys.stderr)
             continue
-        _print_summary(path, args.out / name, report)
+        _print_summary(path, args.out / name, report, localized=localized)
     if failed:
         print(f"binseg segment: {len(failed)} of {len(files)} scans failed", file=sys.stderr)
         return 2
@@ -650,11 +652,36 @@ def segment_recording(segmenter: Segmenter, recording: Path, out: Path, args) ->
     return 0
 
 
-def _print_summary(path: Path, out: Path, report: dict) -> None:
+def _print_summary(path: Path, out: Path, report: dict, *, localized: bool = False) -> None:
+    import sys
+
     counts, timings = report["counts"], report["timings_ms"]
     print(f"{path}: {counts['workpiece_points']} workpiece / {counts['background_points']} background points "
           f"({counts['missing_points']} missing, {counts['outside_grid_points']} outside the grid) in "
           f"{timings['total']:.0f} ms (network {timings['network']:.0f} ms) -> {out}")
+    note = detection_note(report) if localized else None
+    if note:
+        print(f"binseg segment: note: {path}: {note}", file=sys.stderr)
+
+
+#: A detected bin less sure than this gets a note (docs/LOCALIZATION.md: below 0.8 most detections are far off,
+#: below 0.5 nearly all).
+UNSURE_CONFIDENCE = 0.5
+CELL_ADVICE = ("measure the empty bin once (binseg cell --empty EMPTY... --out cell.json) and segment with --cell "
+               "cell.json")
+
+
+def detection_note(report: dict) -> str | None:
+    """What to tell the user of a scan segmented with the bin located in it: no bin found (a flat work surface),
+    or one found unsure; None when the bin was found sure, came from a cell or was tracked."""
+    located = report.get("bin")
+    if located is None:
+        return ("no bin found: segmented as a flat work surface. If a bin is in view (a full one hides its floor), "
+                + CELL_ADVICE)
+    if located.get("source") == "detection" and located.get("confidence", 1.0) < UNSURE_CONFIDENCE:
+        return (f"the bin found is unsure (confidence {located['confidence']:.2f}). If it is full or the view cuts "
+                f"it, {CELL_ADVICE}")
+    return None
 
 
 def register(subparsers) -> None:
