@@ -509,7 +509,8 @@ def test_a_floor_input_model_sees_heights_above_the_located_floor_with_or_withou
 
 def test_segment_notes_a_scan_with_no_bin_or_an_unsure_one_and_names_binseg_cell(tmp_path, tiny_model, capsys):
     from binseg.localization.scenes import ToteScene, make_tote_scene
-    from binseg.segment import UNSURE_CONFIDENCE, detection_note
+    from binseg.localization.bin import SECOND_TRY_CONFIDENCE
+    from binseg.segment import detection_note
 
     flat = make_tote_scene(ToteScene(has_bin=False, num_parts=8, table_half_xy=(0.4, 0.3), spacing=0.006, seed=5))
     tote = make_tote_scene(ToteScene(num_parts=4, spacing=0.006, hole_fraction=0.0, seed=3))
@@ -522,7 +523,7 @@ def test_segment_notes_a_scan_with_no_bin_or_an_unsure_one_and_names_binseg_cell
     assert main(["segment", str(tmp_path / "tote.npy"), "--model", str(tiny_model), "--localize",
                  "--out", str(tmp_path / "t")]) == 0
     report = json.loads((tmp_path / "t" / "report.json").read_text())
-    assert report["bin"]["confidence"] >= UNSURE_CONFIDENCE and "note" not in capsys.readouterr().err
+    assert report["bin"]["confidence"] >= SECOND_TRY_CONFIDENCE and "note" not in capsys.readouterr().err
     # Not localizing, the command has nothing to say of the bin.
     assert main(["segment", str(tmp_path / "flat.npy"), "--model", str(tiny_model), "--no-localize",
                  "--out", str(tmp_path / "n")]) == 0

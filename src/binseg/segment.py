@@ -664,21 +664,22 @@ def _print_summary(path: Path, out: Path, report: dict, *, localized: bool = Fal
         print(f"binseg segment: note: {path}: {note}", file=sys.stderr)
 
 
-#: A detected bin less sure than this gets a note (docs/LOCALIZATION.md: below 0.8 most detections are far off,
-#: below 0.5 nearly all).
-UNSURE_CONFIDENCE = 0.5
 CELL_ADVICE = ("measure the empty bin once (binseg cell --empty EMPTY... --out cell.json) and segment with --cell "
                "cell.json")
 
 
 def detection_note(report: dict) -> str | None:
     """What to tell the user of a scan segmented with the bin located in it: no bin found (a flat work surface),
-    or one found unsure; None when the bin was found sure, came from a cell or was tracked."""
+    or one found unsure; None when the bin was found sure, came from a cell or was tracked. Unsure is below the
+    confidence at which the detection itself tries again (docs/LOCALIZATION.md: below 0.8 most detections are far
+    off, below 0.5 nearly all)."""
+    from binseg.localization.bin import SECOND_TRY_CONFIDENCE
+
     located = report.get("bin")
     if located is None:
         return ("no bin found: segmented as a flat work surface. If a bin is in view (a full one hides its floor), "
                 + CELL_ADVICE)
-    if located.get("source") == "detection" and located.get("confidence", 1.0) < UNSURE_CONFIDENCE:
+    if located.get("source") == "detection" and located.get("confidence", 1.0) < SECOND_TRY_CONFIDENCE:
         return (f"the bin found is unsure (confidence {located['confidence']:.2f}). If it is full or the view cuts "
                 f"it, {CELL_ADVICE}")
     return None
