@@ -1,7 +1,7 @@
 """The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
 
     .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx] [--track]
-        [--no-refine-edges] [--frame camera|level]
+        [--no-refine-edges] [--frame camera|level|auto]
 
 Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
 would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
@@ -11,7 +11,10 @@ By default each scan gets its own bin detection; --track segments them in order 
 the bin (binseg.localization.track), as a cell that scans one bin again and again would.
 --frame camera|level: the scans as a cell without extrinsics would read them: each scan's points taken back to its
 camera's frame (the scan's own T_world_from_cam, inverted), then read as `--frame camera` or `--frame level` reads
-a camera-frame cloud (flipped z up; level: then levelled, binseg.io.level_transform).
+a camera-frame cloud (flipped z up; level: then levelled, binseg.io.level_transform). --frame auto: the same points
+with the missing pixels dropped and shuffled (an unorganized cloud, as a PLY export has it), read as the CLI's
+--frame auto reads a cloud without extrinsics (binseg.io.camera.camera_frame_levelling; as given where it is not
+recognised as a camera's own).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     parser.add_argument("--track", action="store_true", help="one bin-tracking Segmenter for the scans, in order")
-    parser.add_argument("--frame", choices=("camera", "level"), default=None,
+    parser.add_argument("--frame", choices=("camera", "level", "auto"), default=None,
                         help="read the scans as without extrinsics (see above)")
     from binseg.segment import add_decision_arguments, add_localize_arguments
 
@@ -95,6 +98,8 @@ def _without_extrinsics(scan, frame: str):
 
     cam_from_world = np.linalg.inv(np.asarray(scan.meta["camera"]["T_world_from_cam"], dtype=np.float64))
     flat = scan.points.reshape(-1, 3).astype(np.float64)
+    if frame == "auto":
+        return _unorganized_auto(scan, flat, cam_from_world)
     transform = T_UP_FROM_CAM @ cam_from_world
     rotation = transform[:3, :3]                       # world -> the frame read
     up = flat @ rotation.T + transform[:3, 3]
@@ -104,6 +109,27 @@ def _without_extrinsics(scan, frame: str):
     world_up = rotation @ np.array([0.0, 0.0, 1.0])
     angle = float(np.degrees(np.arccos(np.clip(world_up[2], -1.0, 1.0))))
     return dataclasses.replace(scan, points=up.astype(np.float32).reshape(scan.points.shape)), angle
+
+
+def _unorganized_auto(scan, flat: np.ndarray, cam_from_world: np.ndarray):
+    """_without_extrinsics for --frame auto: the scan's measured points in its camera's frame, shuffled, placed as
+    --frame auto places an unorganized cloud."""
+    import dataclasses
+
+    from binseg.io.camera import camera_frame_levelling
+
+    kept = np.flatnonzero(np.isfinite(flat).all(axis=1))
+    kept = kept[np.random.default_rng(0).permutation(len(kept))]
+    camera = flat[kept] @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    transform = camera_frame_levelling(camera)
+    if transform is None:
+        transform = np.eye(4)
+        print(f"{scan.name}: not recognised as a camera-frame cloud; read as z up", flush=True)
+    read = camera @ transform[:3, :3].T + transform[:3, 3]
+    world_up = transform[:3, :3] @ cam_from_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    angle = float(np.degrees(np.arccos(np.clip(world_up[2], -1.0, 1.0))))
+    return dataclasses.replace(scan, points=read.astype(np.float32),
+                               labels=scan.labels.reshape(-1)[kept]), angle
 
 
 if __name__ == "__main__":

@@ -490,6 +490,41 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
     assert not np.array_equal(auto, world)
 
 
+def test_looks_like_pinhole_rays_tells_an_unorganized_camera_frame_cloud(tmp_path, capsys):
+    """The pit cloud of the test above as a PLY export has it: missing pixels dropped (a third of them at random,
+    and two whole columns), the rest shuffled. Its points still lie on the camera's pixel rays, x/z = (u - cx) / fx:
+    is_camera_frame says so, and says no to the same points turned by half a degree, moved z up, or resampled (a
+    random cloud of the same extent). The CLI reads it under --frame auto as --frame level reads it, with a note."""
+    from binseg.cli import main
+    from binseg.io.camera import is_camera_frame, looks_like_pinhole_rays
+    from binseg.io.clouds import T_UP_FROM_CAM
+    from scipy.spatial.transform import Rotation
+
+    rows, cols = np.mgrid[0:60, 0:80]
+    depth = 1.5 + 0.2 * ((rows - 30) ** 2 + (cols - 40) ** 2 < 300)
+    depth[:, [10, 11, 50]] = 0.0  # no returns: gaps of two and three pitches between the columns left
+    cloud = depth_to_points(depth.astype(np.float32), Intrinsics(fx=70.0, fy=70.0, cx=39.5, cy=29.5))
+    rng = np.random.default_rng(3)
+    kept = cloud[np.isfinite(cloud).all(axis=1) & (rng.random(len(cloud)) > 0.33)]
+    kept = kept[rng.permutation(len(kept))]
+    assert len(kept) > 2500 and looks_like_pinhole_rays(kept) and is_camera_frame(kept)
+    assert is_camera_frame(kept[None])  # one row, as an unorganized PointCloud2 gives it
+    turned = kept.astype(np.float64) @ Rotation.from_euler("y", 0.5, degrees=True).as_matrix().T
+    assert not looks_like_pinhole_rays(turned)
+    assert not looks_like_pinhole_rays(kept @ T_UP_FROM_CAM[:3, :3].T + [0.0, 0.0, 2.0])
+    resampled = rng.uniform(kept.min(axis=0), kept.max(axis=0), kept.shape)
+    assert not looks_like_pinhole_rays(resampled)
+    np.save(tmp_path / "cam.npy", kept)
+    for frame, noted in (("auto", "read as --frame level"), ("world", "as --frame world asks"), ("level", None)):
+        assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
+                     "--out", str(tmp_path / frame)]) == 0
+        err = capsys.readouterr().err
+        assert ("pixel rays" in err) == (noted is not None) and (noted is None or noted in err)
+    auto, level, world = (np.load(tmp_path / frame / "frame.npy") for frame in ("auto", "level", "world"))
+    np.testing.assert_array_equal(auto, level)
+    assert not np.array_equal(auto, world)
+
+
 def test_level_transform_takes_the_support_under_a_larger_tilted_face():
     """A part's face tilted 25 degrees, twice as many points as the table under it: the table is levelled (the
     face has the table below its plane, the table has nothing below it), within 0.1 degree."""

@@ -503,14 +503,18 @@ def test_segment_recording_levels_a_tilted_cameras_clouds(tmp_path, rule_model, 
     assert (labels["camera"] != truth).mean() > 0.1
 
 
-def test_segment_recording_auto_levels_camera_frame_driver_clouds(tmp_path, rule_model, capsys):
-    """A driver's organized cloud in its camera's frame (a pinhole grid over a floor with a pit), recorded: the
-    default --frame auto reads it as --frame level does (the same labels) and says so."""
+@pytest.mark.parametrize("organized", [True, False])
+def test_segment_recording_auto_levels_camera_frame_driver_clouds(tmp_path, rule_model, capsys, organized):
+    """A driver's cloud in its camera's frame (a pinhole grid over a floor with a pit), recorded organized, or
+    unorganized with a fifth of its pixels dropped (one row, as drivers that drop NaNs publish it): the default
+    --frame auto reads it as --frame level does (the same labels) and says so."""
     from binseg.io.camera import Intrinsics, depth_to_points
 
     rows, cols = np.mgrid[0:40, 0:50]
     depth = 0.6 + 0.03 * ((rows - 20) ** 2 + (cols - 25) ** 2 < 80)
     cloud = depth_to_points(depth.astype(np.float32), Intrinsics(fx=60.0, fy=60.0, cx=24.5, cy=19.5)).reshape(40, 50, 3)
+    if not organized:
+        cloud = cloud.reshape(-1, 3)[np.random.default_rng(2).random(40 * 50) > 0.2]
     recording = write_recording(tmp_path / "rec", "mcap", cloud_messages([(cloud, None)], PLAIN_F64))
     labels, notes = {}, {}
     for frame in ("auto", "level"):

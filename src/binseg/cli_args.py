@@ -28,33 +28,36 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                        help="world: z already up; camera: camera-frame cloud looking down (distance becomes "
                             "height); level: a camera-frame cloud from a tilted sensor without extrinsics, turned "
                             "so that its table or floor is level; auto: camera for depth images without "
-                            "extrinsics, level for organized clouds in their camera's frame, else world (default)")
+                            "extrinsics, level for clouds in their camera's frame (an organized one by its pixel grid, an "
+                            "unorganized one by its points on the pixel rays), else world (default)")
     group.add_argument("--depth-scale", type=float, default=0.001, help="metres per count of a 16-bit depth PNG")
 
 
 def load_input_cloud(path: Path, args):
-    """read_cloud with the options of add_input_arguments. An organized cloud with no extrinsics that is in fact in
-    its camera's frame (io.camera.looks_like_camera_frame) is read as --frame level under --frame auto, and gets a
-    note on stderr either way: read as z up, its floor would be where the camera is."""
-    from binseg.io.camera import camera_frame_levelling, looks_like_camera_frame
+    """read_cloud with the options of add_input_arguments. A cloud with no extrinsics that is in fact in its camera's
+    frame (io.camera.is_camera_frame: an organized one by its pixel grid, an unorganized one by its points on the
+    pixel rays) is read as --frame level under --frame auto, and gets a note on stderr either way: read as z up,
+    its floor would be where the camera is."""
+    from binseg.io.camera import camera_frame_levelling, is_camera_frame
     from binseg.io.clouds import read_cloud
     from binseg.types import PointCloud
 
     cloud = read_cloud(path, intrinsics=args.intrinsics, extrinsics=args.extrinsics, units=args.units,
                        frame=args.frame, depth_scale=args.depth_scale)
-    if args.extrinsics is not None or args.intrinsics is not None or cloud.organized_shape is None:
+    if args.extrinsics is not None or args.intrinsics is not None or args.frame not in ("world", "auto"):
         return cloud
-    organized = cloud.points.reshape(*cloud.organized_shape, 3)
-    if args.frame == "world" and looks_like_camera_frame(organized):
-        print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid), read here as z "
-              "up as --frame world asks; give --extrinsics T_world_from_cam, or --frame level (a tilted camera)",
-              file=sys.stderr)
+    as_read = cloud.points if cloud.organized_shape is None else cloud.points.reshape(*cloud.organized_shape, 3)
+    evidence = "its points lie on a camera's pixel rays" if cloud.organized_shape is None else \
+        "x/z and y/z follow the pixel grid"
+    if args.frame == "world" and is_camera_frame(as_read):
+        print(f"note: {path} looks like a camera-frame cloud ({evidence}), read here as z up as --frame world asks; "
+              "give --extrinsics T_world_from_cam, or --frame level (a tilted camera)", file=sys.stderr)
     elif args.frame == "auto":  # read as given (z up): the points are still the camera's own
-        transform = camera_frame_levelling(organized)
+        transform = camera_frame_levelling(as_read)
         if transform is not None:
-            print(f"note: {path} looks like a camera-frame cloud (x/z and y/z follow the pixel grid): read as --frame "
-                  "level, levelled on its table or floor; give --extrinsics T_world_from_cam, or --frame world to read "
-                  "it as z up", file=sys.stderr)
+            print(f"note: {path} looks like a camera-frame cloud ({evidence}): read as --frame level, levelled on its "
+                  "table or floor; give --extrinsics T_world_from_cam, or --frame world to read it as z up",
+                  file=sys.stderr)
             points = cloud.points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
             cloud = PointCloud(points=points.astype(np.float32), organized_shape=cloud.organized_shape,
                                labels=cloud.labels)

@@ -613,10 +613,10 @@ def segment_recording(segmenter: Segmenter, recording: Path, out: Path, args) ->
                     levelled = rosbag.first_cloud_levelling(cloud.points, transform, args.frame)
                     if levelled is not None:
                         if args.frame == "auto":
-                            print(f"note: {recording}: its clouds look like camera-frame clouds (x/z and y/z follow "
-                                  "the pixel grid): read as --frame level, levelled on the first one's table or floor; "
-                                  "give --extrinsics T_world_from_cam, or --frame world to read them as z up",
-                                  file=sys.stderr)
+                            print(f"note: {recording}: its clouds look like camera-frame clouds (their points follow "
+                                  "the pixel grid, or lie on a camera's pixel rays): read as --frame level, levelled on "
+                                  "the first one's table or floor; give --extrinsics T_world_from_cam, or --frame world "
+                                  "to read them as z up", file=sys.stderr)
                         transform = levelled
                         cloud = rosbag.message_to_cloud(recorded, units=args.units, extrinsics=transform)
                 report, labels = _segment_points(segmenter, cloud.points, out / recorded.name, read_start,

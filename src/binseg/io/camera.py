@@ -262,15 +262,66 @@ def level_transform(points: np.ndarray, *, max_tilt_deg: float = LEVEL_MAX_TILT_
 
 
 def camera_frame_levelling(points: np.ndarray) -> np.ndarray | None:
-    """(4, 4) camera-to-world transform for an organized (H, W, 3) cloud that is in its camera's frame
-    (looks_like_camera_frame): flipped z up (clouds.T_UP_FROM_CAM), then levelled (level_transform); None for any
-    other cloud. What --frame auto does with such a cloud."""
+    """(4, 4) camera-to-world transform for a cloud that is in its camera's frame (is_camera_frame): flipped z up
+    (clouds.T_UP_FROM_CAM), then levelled (level_transform); None for any other cloud. What --frame auto does
+    with such a cloud."""
     from binseg.io.clouds import T_UP_FROM_CAM
 
     points = np.asarray(points)
-    if points.ndim != 3 or not looks_like_camera_frame(points):
+    if not is_camera_frame(points):
         return None
     return level_transform(points.reshape(-1, 3).astype(np.float64) @ T_UP_FROM_CAM[:3, :3].T) @ T_UP_FROM_CAM
+
+
+def is_camera_frame(points: np.ndarray) -> bool:
+    """Whether a cloud is in its camera's optical frame: an organized (H, W, 3) one by its pixel grid
+    (looks_like_camera_frame), any other ((N, 3), or a single row as an unorganized PointCloud2 has) by its
+    points lying on a pinhole camera's pixel rays (looks_like_pinhole_rays)."""
+    points = np.asarray(points)
+    if points.ndim == 3 and min(points.shape[:2]) >= 4:
+        return looks_like_camera_frame(points)
+    return points.shape[-1:] == (3,) and looks_like_pinhole_rays(points.reshape(-1, 3))
+
+
+#: Pixel ray directions x/z (and y/z) of one image column (row) agree to float32 rounding, ~1e-7; neighbouring
+#: columns differ by 1/fx, over 1e-4 for any sensor below 10,000 pixels of focal length.
+RAY_TOLERANCE = 1e-5
+#: At most this many points are looked at (a sample holds the lattice as well as all of them).
+RAY_MAX_POINTS = 200_000
+
+
+def looks_like_pinhole_rays(points: np.ndarray, *, min_depth_spread: float = 0.02,
+                            tolerance: float = RAY_TOLERANCE) -> bool:
+    """Whether an unorganized (N, 3) cloud is a depth image back-projected in its camera's frame, with its missing
+    pixels dropped (a PLY export, an unorganized PointCloud2): every point in front of the camera (z > 0), and
+    x / z and y / z each taking a few evenly spaced values, (column - cx) / fx and (row - cy) / fy. A cloud in any
+    other frame (z up, turned or moved), filtered or resampled, spreads those ratios continuously; a lens model
+    with distortion breaks the lattice too (then this says False).
+    tolerance : largest spread of one column's (row's) ratio, and of the lattice's fit, in units of the ratio."""
+    points = np.asarray(points).reshape(-1, 3)
+    points = np.asarray(points[::max(1, len(points) // RAY_MAX_POINTS)], dtype=np.float64)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < 1000 or (points[:, 2] <= 0).mean() > 0.001 or np.ptp(points[:, 2]) < min_depth_spread:
+        return False
+    front = points[points[:, 2] > 0]
+    return all(_on_even_lattice(front[:, axis] / front[:, 2], tolerance) for axis in (0, 1))
+
+
+def _on_even_lattice(values: np.ndarray, tolerance: float) -> bool:
+    """Whether values cluster on a few points a + k p (integers k): each cluster within tolerance, at least four
+    values in a cluster on average, and the clusters' gaps whole multiples of one pitch p."""
+    ordered = np.sort(values)
+    starts = np.flatnonzero(np.diff(ordered) > tolerance) + 1
+    bounds = np.concatenate([[0], starts, [len(ordered)]])
+    if not 8 <= len(bounds) - 1 <= len(ordered) / 4:
+        return False
+    low, high = ordered[bounds[:-1]], ordered[bounds[1:] - 1]
+    if np.max(high - low) > tolerance:
+        return False
+    gaps = np.diff((low + high) / 2)
+    pitch = float(np.median(gaps))
+    steps = gaps / pitch
+    return bool(np.all(np.abs(steps - np.round(steps)) * pitch <= tolerance))
 
 
 def looks_like_camera_frame(points: np.ndarray, *, min_depth_spread: float = 0.02, tolerance: float = 1e-4) -> bool:

@@ -438,7 +438,7 @@ def first_cloud_levelling(points: np.ndarray, transform, frame: str):
     """The transform that levels a recording's clouds, found once on its first cloud (a cell's camera stays put,
     and each search costs tens of ms), or None to keep `transform`. points : the first cloud as `transform` placed
     it. frame "level": levelled (camera.level_transform) on top of the flip; "auto": the same, from the camera's own
-    frame, when the cloud is organized and in it (camera.looks_like_camera_frame); else None."""
+    frame, when the cloud is in it (camera.is_camera_frame: organized, or on its pixel rays); else None."""
     from binseg.io.camera import camera_frame_levelling, level_transform
 
     if frame == "level":
