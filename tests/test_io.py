@@ -89,6 +89,60 @@ def test_depth_npy_and_png_in_camera_frame(tmp_path):
     assert np.allclose(from_png.points, cloud.points, equal_nan=True)
 
 
+def _baseline_tiff(path, image: np.ndarray) -> None:
+    """An uncompressed little-endian TIFF of a float32 (H, W, C) image, samples interleaved in file order, written
+    from the TIFF 6.0 spec's tags alone (no imaging library: the reader under test must not check itself)."""
+    import struct
+
+    rows, cols, channels = image.shape
+    data = np.ascontiguousarray(image, dtype="<f4").tobytes()
+    arrays_at = 8 + len(data)  # BitsPerSample and SampleFormat, one SHORT per channel, after the pixels
+    arrays = struct.pack(f"<{2 * channels}H", *[32] * channels, *[3] * channels)
+
+    def per_channel(values_at: int, value: int) -> bytes:  # a SHORT array: inline when it fits 4 bytes
+        return struct.pack("<HH", value, 0) if channels == 1 else struct.pack("<I", values_at)
+
+    short, long_ = (lambda value: struct.pack("<HH", value, 0)), (lambda value: struct.pack("<I", value))
+    entries = [(256, 4, 1, long_(cols)), (257, 4, 1, long_(rows)), (258, 3, channels, per_channel(arrays_at, 32)),
+               (259, 3, 1, short(1)), (262, 3, 1, short(2 if channels == 3 else 1)), (273, 4, 1, long_(8)),
+               (277, 3, 1, short(channels)), (278, 4, 1, long_(rows)), (279, 4, 1, long_(len(data))),
+               (284, 3, 1, short(1)), (339, 3, channels, per_channel(arrays_at + 2 * channels, 3))]
+    ifd = struct.pack("<H", len(entries)) + b"".join(struct.pack("<HHI", tag, kind, count) + value
+                                                     for tag, kind, count, value in entries) + struct.pack("<I", 0)
+    path.write_bytes(b"II*\x00" + struct.pack("<I", arrays_at + len(arrays)) + data + arrays + ifd)
+
+
+def test_tiff_depth_maps_and_xyz_clouds(tmp_path):
+    """A float depth map in mm (--units mm), a 16-bit one (depth scale) and a three-channel X, Y, Z cloud, each a TIFF
+    as sensors export them: the same points as the depth array read with intrinsics; a bad TIFF gets one clear error."""
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0, "width": 4, "height": 2}))
+    depth = np.array([[0.0, 1.5, 1.25, 1.5], [1.0, 1.5, 1.5, 2.0]], np.float32)
+    np.save(tmp_path / "depth.npy", depth)
+    expected = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json")
+    _baseline_tiff(tmp_path / "depth_mm.tif", (depth * 1000)[:, :, None])
+    from_float = read_cloud(tmp_path / "depth_mm.tif", intrinsics=tmp_path / "K.json", units="mm")
+    assert from_float.organized_shape == (2, 4)
+    np.testing.assert_allclose(from_float.points, expected.points, rtol=1e-6, equal_nan=True)
+    cv2.imwrite(str(tmp_path / "depth16.tiff"), (depth * 1000).astype(np.uint16))
+    from_counts = read_cloud(tmp_path / "depth16.tiff", intrinsics=tmp_path / "K.json", depth_scale=0.001)
+    np.testing.assert_allclose(from_counts.points, expected.points, rtol=1e-6, equal_nan=True)
+    # The organized XYZ cloud of the same depth, in its camera's frame, mm; no return = (0, 0, 0).
+    camera = read_cloud(tmp_path / "depth.npy", intrinsics=tmp_path / "K.json", frame="world").points
+    xyz = np.nan_to_num(camera, nan=0.0).reshape(2, 4, 3) * 1000
+    _baseline_tiff(tmp_path / "cloud.tif", xyz)
+    cloud = read_cloud(tmp_path / "cloud.tif", units="mm", frame="world")
+    assert cloud.organized_shape == (2, 4)
+    np.testing.assert_allclose(cloud.points, camera, rtol=1e-6, atol=1e-9, equal_nan=True)
+    with pytest.raises(InputError, match="needs pinhole intrinsics"):
+        read_cloud(tmp_path / "depth_mm.tif")
+    cv2.imwrite(str(tmp_path / "grey.tif"), np.zeros((2, 4), np.uint8))
+    with pytest.raises(InputError, match="must be a depth map"):
+        read_cloud(tmp_path / "grey.tif", intrinsics=tmp_path / "K.json")
+    (tmp_path / "broken.tif").write_bytes(b"II*\x00" + b"\x07" * 40)
+    with pytest.raises(InputError, match="could not read .* as a TIFF"):
+        read_cloud(tmp_path / "broken.tif", intrinsics=tmp_path / "K.json")
+
+
 def test_camera_to_z_up_turns_about_the_camera_x_axis(tmp_path):
     # A camera looking down: image right (+u) stays +x, image up (-v) becomes +y, distance becomes -z.
     (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0, "width": 4, "height": 2}))

@@ -1,7 +1,9 @@
 """Point-cloud files in, PLY out.
 
 read_cloud: PLY (ascii/binary), PCD (organized kept), NPY/NPZ ((N, 3), (H, W, 3) organized, or a depth
-image with intrinsics), XYZ/CSV/TXT text, depth PNG (16-bit, with intrinsics) -> PointCloud in a z-up frame.
+image with intrinsics), XYZ/CSV/TXT text, depth PNG (16-bit, with intrinsics), TIFF (a depth map with
+intrinsics, or three float channels X, Y, Z: an organized cloud, as industrial sensors export them)
+-> PointCloud in a z-up frame.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from binseg.io.camera import Intrinsics, check_transform, depth_to_points, level
 from binseg.types import UNITS, PointCloud
 
 FRAMES = ("auto", "world", "camera", "level")
-CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".xyzn", ".pts", ".txt", ".csv", ".png")
+CLOUD_SUFFIXES = (".ply", ".pcd", ".npy", ".npz", ".xyz", ".xyzn", ".pts", ".txt", ".csv", ".png", ".tif", ".tiff")
 #: Rotation by 180 degrees about the camera x axis: camera (x right, y down, z forward) -> a z-up frame
 #: whose height is minus the distance along the optical axis.
 T_UP_FROM_CAM = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -160,6 +162,28 @@ def _read_array_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     raise InputError(f"{path} must hold an array named 'points' (or a single array), got {', '.join(arrays)}")
 
 
+def _read_tiff(path: Path, depth_scale: float) -> np.ndarray:
+    """A TIFF as industrial sensors export them: a depth map (one channel: float in the file's units, or 16-bit
+    counts of depth_scale) -> (H, W) float32; or an organized point cloud (three float channels X, Y, Z) ->
+    (H, W, 3) float32."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(f"could not read {path} as a TIFF image: the file is truncated, compressed in a way OpenCV "
+                         "cannot read, or not a TIFF")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2 and image.dtype == np.uint16:
+        return image.astype(np.float32) * np.float32(depth_scale)
+    if image.ndim == 2 and np.issubdtype(image.dtype, np.floating):
+        return image.astype(np.float32)
+    if image.ndim == 3 and image.shape[2] == 3 and np.issubdtype(image.dtype, np.floating):
+        return np.ascontiguousarray(image[:, :, ::-1], dtype=np.float32)  # OpenCV hands colour channels back BGR
+    raise InputError(f"TIFF {path} must be a depth map (one float or 16-bit channel) or an organized point cloud "
+                     f"(three float channels X, Y, Z), got {image.dtype} with shape {image.shape}")
+
+
 def _read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
     import cv2
 
@@ -244,6 +268,14 @@ def read_cloud(
             raise InputError(f"depth image {path} needs pinhole intrinsics: give --intrinsics K.json")
         depth = _read_depth_png(path, depth_scale)
         points, organized, is_depth_image = depth_to_points(depth, intrinsics), depth.shape, True
+    elif suffix in (".tif", ".tiff"):
+        image = _read_tiff(path, depth_scale)
+        if image.ndim == 3:
+            points, organized = image.reshape(-1, 3), image.shape[:2]
+        elif intrinsics is None:
+            raise InputError(f"depth image {path} needs pinhole intrinsics: give --intrinsics K.json")
+        else:
+            points, organized, is_depth_image = depth_to_points(image, intrinsics), image.shape, True
     else:
         points = _read_text(path)
 
