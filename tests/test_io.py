@@ -9,6 +9,7 @@ import pytest
 from binseg._checks import InputError
 from binseg.io.camera import Intrinsics, depth_to_points, read_extrinsics, read_intrinsics
 from binseg.io.clouds import read_cloud, write_ply
+from binseg.io.layout import read_dataset_scans
 
 POINTS = np.array([[0.0, 0.1, 0.2], [1.0, 1.1, 1.2], [-0.5, 0.25, 0.75]], np.float32)
 
@@ -141,6 +142,43 @@ def test_tiff_depth_maps_and_xyz_clouds(tmp_path):
     (tmp_path / "broken.tif").write_bytes(b"II*\x00" + b"\x07" * 40)
     with pytest.raises(InputError, match="could not read .* as a TIFF"):
         read_cloud(tmp_path / "broken.tif", intrinsics=tmp_path / "K.json")
+
+
+def test_images_claiming_gigapixels_are_refused_before_decoding(tmp_path):
+    """A PNG or TIFF (either byte order, classic or BigTIFF) whose header claims 100,000 x 100,000 pixels is refused
+    by its header alone, with a message naming the file, as is a mask of a PhoXi folder; OpenCV would allocate the
+    claimed 20 GB first. The image of a real sensor's size reads."""
+    import struct
+    import zlib
+
+    from binseg.io.clouds import MAX_IMAGE_PIXELS, check_image_size
+
+    (tmp_path / "K.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0}))
+    ihdr = struct.pack(">IIBBBBB", 100_000, 100_000, 16, 0, 0, 0, 0)
+    png = b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    (tmp_path / "bomb.png").write_bytes(png + b"\x00" * 64)
+    tiffs = {"le.tif": b"II" + struct.pack("<HI", 42, 8) + struct.pack("<H", 2)
+             + struct.pack("<HHII", 256, 4, 1, 100_000) + struct.pack("<HHII", 257, 4, 1, 100_000),
+             "be.tiff": b"MM" + struct.pack(">HI", 42, 8) + struct.pack(">H", 2)
+             + struct.pack(">HHIHH", 256, 3, 1, 60_000, 0) + struct.pack(">HHIHH", 257, 3, 1, 60_000, 0),
+             "big.tif": b"II" + struct.pack("<HHHQ", 43, 8, 0, 16) + struct.pack("<Q", 2)
+             + struct.pack("<HHQQ", 256, 16, 1, 100_000) + struct.pack("<HHQQ", 257, 16, 1, 100_000)}
+    for name, data in tiffs.items():
+        (tmp_path / name).write_bytes(data + struct.pack("<I", 0))
+    for name in ("bomb.png", *tiffs):
+        with pytest.raises(InputError, match=f"{name} claims a .* image, more than"):
+            read_cloud(tmp_path / name, intrinsics=tmp_path / "K.json")
+    phoxi = tmp_path / "phoxi"
+    phoxi.mkdir()
+    (phoxi / "cam.intr").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 1.5, "cy": 1.0}))
+    (phoxi / "cam.tf").write_text("cam\nworld\n0 0 1\n1 0 0\n0 1 0\n0 0 1\n")
+    np.save(phoxi / "depth_0.npy", np.ones((2, 4, 1), np.float32))
+    (phoxi / "segmask_0.png").write_bytes(png + b"\x00" * 64)
+    with pytest.raises(InputError, match="segmask_0.png claims"):
+        read_dataset_scans(phoxi)
+    cv2.imwrite(str(tmp_path / "sensor.png"), np.zeros((1544, 2064), np.uint16))
+    check_image_size(tmp_path / "sensor.png")  # a PhoXi-sized image passes
+    assert 1544 * 2064 < MAX_IMAGE_PIXELS
 
 
 def test_camera_to_z_up_turns_about_the_camera_x_axis(tmp_path):

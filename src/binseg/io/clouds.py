@@ -162,12 +162,58 @@ def _read_array_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     raise InputError(f"{path} must hold an array named 'points' (or a single array), got {', '.join(arrays)}")
 
 
+#: Largest image (pixels) read as a depth map or organized cloud: ten times a 5-megapixel sensor. A compressed PNG
+#: or TIFF of a few kilobytes can claim gigapixels, which OpenCV would allocate before decoding.
+MAX_IMAGE_PIXELS = 50_000_000
+
+
+def check_image_size(path: Path) -> None:
+    """Refuse a PNG or TIFF whose header claims more than MAX_IMAGE_PIXELS, before anything decodes it. The
+    size is read from the header itself (PNG IHDR, the first TIFF or BigTIFF directory's ImageWidth and
+    ImageLength): imaging libraries allocate the claimed size first. A header this cannot parse is left to the
+    decoder, whose own error then applies."""
+    import struct
+
+    with open(path, "rb") as file:
+        head = file.read(16)
+        size = None
+        if head[:8] == b"\x89PNG\r\n\x1a\n":
+            chunk = head[8:16] + file.read(8)
+            if chunk[4:8] == b"IHDR":
+                size = struct.unpack(">II", chunk[8:16])
+        elif head[:2] in (b"II", b"MM"):
+            order = "<" if head[:2] == b"II" else ">"
+            version = struct.unpack(order + "H", head[2:4])[0]
+            big = version == 43
+            if version in (42, 43):
+                offset = struct.unpack(order + ("Q" if big else "I"), head[8:16] if big else head[4:8])[0]
+                file.seek(offset)
+                count_format, entry_size = (order + "Q", 20) if big else (order + "H", 12)
+                count_bytes = file.read(struct.calcsize(count_format))
+                if len(count_bytes) == struct.calcsize(count_format):
+                    count = min(struct.unpack(count_format, count_bytes)[0], 4096)
+                    entries = file.read(count * entry_size)
+                    found = {}
+                    for start in range(0, len(entries) - entry_size + 1, entry_size):
+                        tag, kind = struct.unpack(order + "HH", entries[start:start + 4])
+                        value = entries[start + (12 if big else 8):start + entry_size]
+                        if tag in (256, 257) and kind in (3, 4, 16):
+                            found[tag] = struct.unpack(order + {3: "H", 4: "I", 16: "Q"}[kind],
+                                                       value[:{3: 2, 4: 4, 16: 8}[kind]])[0]
+                    if 256 in found and 257 in found:
+                        size = (found[256], found[257])
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise InputError(f"{path} claims a {size[0]} x {size[1]} image, more than the {MAX_IMAGE_PIXELS:,} pixels "
+                         "of any depth sensor; the file is corrupt or not a scan")
+
+
 def _read_tiff(path: Path, depth_scale: float) -> np.ndarray:
     """A TIFF as industrial sensors export them: a depth map (one channel: float in the file's units, or 16-bit
     counts of depth_scale) -> (H, W) float32; or an organized point cloud (three float channels X, Y, Z) ->
     (H, W, 3) float32."""
     import cv2
 
+    check_image_size(path)
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError(f"could not read {path} as a TIFF image: the file is truncated, compressed in a way OpenCV "
@@ -187,6 +233,7 @@ def _read_tiff(path: Path, depth_scale: float) -> np.ndarray:
 def _read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
     import cv2
 
+    check_image_size(path)
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise InputError(f"could not read {path} as an image: the file is truncated or not a PNG")

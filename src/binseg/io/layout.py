@@ -273,6 +273,7 @@ def read_phoxi_scans(folder: Path) -> list[Scan]:
     import cv2
 
     from binseg.io.camera import depth_to_points, read_extrinsics, read_intrinsics
+    from binseg.io.clouds import check_image_size
 
     folder = Path(folder)
     intrinsics = read_intrinsics(next(iter(sorted(folder.glob("*.intr")))))
@@ -291,6 +292,7 @@ def read_phoxi_scans(folder: Path) -> list[Scan]:
         labels = None
         mask_file = folder / f"segmask_{index}.png"
         if mask_file.is_file():
+            check_image_size(mask_file)
             mask = cv2.imread(str(mask_file), cv2.IMREAD_UNCHANGED)
             if mask is None or mask.shape[:2] != depth.shape:
                 raise InputError(f"mask {mask_file} must be an image of the depth size {depth.shape}")
