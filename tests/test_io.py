@@ -551,9 +551,11 @@ def _rotation_between(world: np.ndarray, read: np.ndarray) -> np.ndarray:
 
 
 def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_path, capsys):
-    """An organized cloud made from a depth image with intrinsics is in its camera's frame; the same points turned
-    z up (flipped, moved 2 m up), or turned by 5 degrees, are not; a flat wall too little deep says nothing. The
-    CLI notes it on stderr when such a cloud is read as z up, and not when --frame level reads it."""
+    """An organized cloud made from a depth image with intrinsics is in its camera's frame, and so is one whose
+    rays bend with a lens's distortion (k1 = -0.3, k2 = 0.1, tangential 0.001: cv2.undistortPoints), or the frame
+    turned by 5 degrees about the optical centre (a camera turned); the same points turned z up (flipped, moved 2 m
+    up) are not, nor moved 5 cm sideways and 1 m on; a flat wall too little deep says nothing. The CLI notes it on
+    stderr when such a cloud is read as z up, and not when --frame level reads it."""
     from binseg.cli import main
     from binseg.io.camera import looks_like_camera_frame
     from binseg.io.clouds import T_UP_FROM_CAM
@@ -568,7 +570,15 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
     up = cloud.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T + [0.0, 0.0, 2.0]
     assert not looks_like_camera_frame(up.reshape(60, 80, 3))
     turned = cloud.reshape(-1, 3) @ Rotation.from_euler("x", 5, degrees=True).as_matrix().T
-    assert not looks_like_camera_frame(turned.reshape(60, 80, 3))
+    assert looks_like_camera_frame(turned.reshape(60, 80, 3))
+    assert not looks_like_camera_frame((cloud.reshape(-1, 3) + [0.05, 0.0, 1.0]).reshape(60, 80, 3))
+    lens = np.array([[70.0, 0, 39.5], [0, 70.0, 29.5], [0, 0, 1]])
+    pixels = np.stack([cols.ravel(), rows.ravel()], axis=1).astype(np.float64)[:, None]
+    rays = cv2.undistortPoints(pixels, lens, np.array([-0.3, 0.1, 0.001, -0.001]))[:, 0]
+    bent = np.column_stack([rays * depth.reshape(-1, 1), depth.reshape(-1)]).reshape(60, 80, 3)
+    assert np.ptp(bent[:, 0, 0] / bent[:, 0, 2]) > 0.01  # not a pinhole's: x / z varies down one column
+    assert looks_like_camera_frame(bent)
+    assert not looks_like_camera_frame((bent.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T + [0, 0, 2.0]).reshape(60, 80, 3))
     assert not looks_like_camera_frame(depth_to_points(np.full((60, 80), 1.5, np.float32), intrinsics).reshape(60, 80, 3))
     np.save(tmp_path / "cam.npy", cloud)
     for frame, noted in (("auto", "read as --frame level"), ("world", "as --frame world asks"), ("level", None)):
