@@ -53,6 +53,25 @@ def test_other_totes(scene):
     _check_against_truth(detect_bin(make_tote_scene(scene)), scene)
 
 
+@pytest.mark.parametrize("seed", [0, 2])
+def test_returns_far_below_the_floor_in_wall_cells_leave_the_bin_a_bin(seed):
+    """A long-range sensor returns the room's floor 0.7 m below the table, and flying pixels between it and the bin
+    land in the cells over the drafted walls (here one per 2 mm of the rim, 0.5-3 cm inside it, 5-70 cm below the
+    floor). Those cells' highest points are on the wall; their means lie below the floor. The bin is found, within
+    the benchmark's thresholds; detection version 7 counted those cells below the floor and reported a flat surface."""
+    from binseg.localization.scenes import _densify
+
+    scene = ToteScene(seed=seed, num_parts=4)
+    rng = np.random.default_rng(seed)
+    rim = _densify(scene.rim_polygon(), 0.002)
+    inward = np.asarray(scene.centre_xy) - rim
+    inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+    flying = np.column_stack([rim + inward * rng.uniform(0.005, 0.03, (len(rim), 1)),
+                              rng.uniform(-0.7, -0.05, len(rim))])
+    detection = detect_bin(np.concatenate([make_tote_scene(scene), flying]))
+    _check_against_truth(detection, scene)
+
+
 def test_one_percent_outliers_up_to_20_m_do_not_change_the_detection(tote_detection):
     noisy = make_tote_scene(ToteScene(**{**TOTE.__dict__, "stray_fraction": 0.01, "stray_range": 20.0}))
     detection = detect_bin(noisy)

@@ -46,8 +46,9 @@ MAX_PLANES = 10
 #: looked for below the basin's contents (not the rim top beside it); 5: a rounded rectangle fitted to the rim edges
 #: replaces the outline where it explains them (_boxy_outline); 6: the floor's level from its lowest layer of
 #: patch medians (_patch_floor_level); 7: a second try where the first finds no bin or an unsure one, with wide
-#: unseen patches at their border's highest height (SECOND_TRY_CONFIDENCE).
-DETECTION_VERSION = 7
+#: unseen patches at their border's highest height (SECOND_TRY_CONFIDENCE); 8: a cell lies below a basin's floor
+#: where its highest point does, not its mean (_basin_floor).
+DETECTION_VERSION = 8
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -596,15 +597,17 @@ def _basin_floor(image: _HeightImage, region: np.ndarray, is_flat: np.ndarray, *
         rs, cs = np.nonzero(region & is_flat & ~left_out)
         judged = region & measured & ~left_out
         rm, cm = np.nonzero(judged)
+        # Below the floor is where a cell's highest point is: the mean of a cell that straddles a drop (a rim, and
+        # the room's floor seen beyond it by a long-range sensor, or flying pixels between them) lies between the two.
+        tops = np.column_stack([x[cm], y[rm], image.top[rm, cm]])
         plane = _lowest_plane(np.column_stack([x[cs], y[rs], image.mean[rs, cs]]), tolerance=tolerance,
-                              min_cells=min_cells, seed=seed,
-                              support=np.column_stack([x[cm], y[rm], image.mean[rm, cm]]))
+                              min_cells=min_cells, seed=seed, support=tops)
         if plane is None:
             continue
         above = _above(image, plane, image.mean)
         with np.errstate(invalid="ignore"):
             floor_cells = int((region & is_flat & ~left_out & (np.abs(above) < tolerance)).sum())
-            below = int((judged & (above < -2 * tolerance)).sum())
+            below = int((plane_height(plane, tops) < -2 * tolerance).sum())
         if floor_cells >= max(8, min_cells // 4) and below <= MAX_BELOW_SHARE * max(int(judged.sum()), 1):
             return plane, floor_cells
     return None
