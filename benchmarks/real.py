@@ -1,7 +1,7 @@
 """The shipped model on real scans, full view, no box given: point IoU against the scans' own masks.
 
     .venv/bin/python benchmarks/real.py [--model M] [--data ../shared/real/phoxi] [--backend torch|onnx] [--track]
-        [--no-refine-edges] [--frame camera|level|auto]
+        [--no-refine-edges] [--frame camera|level|auto] [--turn DEG]
 
 Every scan of --data (a binseg dataset or a PhoXi example folder) is segmented exactly as `binseg segment`
 would, on all of its points. The figures are on points with a label (the mask's missing-depth pixels are
@@ -15,6 +15,8 @@ a camera-frame cloud (flipped z up; level: then levelled, binseg.io.level_transf
 with the missing pixels dropped and shuffled (an unorganized cloud, as a PLY export has it), read as the CLI's
 --frame auto reads a cloud without extrinsics (binseg.io.camera.camera_frame_levelling; as given where it is not
 recognised as a camera's own).
+--turn DEG: each scan's points turned about the world z axis by DEG degrees first (a bin at another angle to the
+world's axes; labels go with their points): a segmentation that depends only on the scene scores the same.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "real" / "phoxi")
     parser.add_argument("--backend", default="auto", choices=("auto", "torch", "onnx"))
     parser.add_argument("--track", action="store_true", help="one bin-tracking Segmenter for the scans, in order")
+    parser.add_argument("--turn", type=float, default=0.0, metavar="DEG",
+                        help="turn each scan about the world z axis by this many degrees first (see above)")
     parser.add_argument("--frame", choices=("camera", "level", "auto"), default=None,
                         help="read the scans as without extrinsics (see above)")
     from binseg.segment import add_decision_arguments, add_localize_arguments
@@ -52,6 +56,8 @@ def main() -> None:
                                decision_margin=args.decision_margin, track_bin=args.track,
                                refine_edges=args.refine_edges, height_prior=args.height_prior)
     scans = read_dataset_scans(args.data)
+    if args.turn:
+        scans = [_turned(scan, args.turn) for scan in scans]
     off_level = []
     if args.frame is not None:
         scans, off_level = zip(*[_without_extrinsics(scan, args.frame) for scan in scans])
@@ -109,6 +115,20 @@ def _without_extrinsics(scan, frame: str):
     world_up = rotation @ np.array([0.0, 0.0, 1.0])
     angle = float(np.degrees(np.arccos(np.clip(world_up[2], -1.0, 1.0))))
     return dataclasses.replace(scan, points=up.astype(np.float32).reshape(scan.points.shape)), angle
+
+
+def _turned(scan, degrees: float):
+    """The scan with its points (and its camera pose, which --frame reads) turned about the world z axis."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+    points = scan.points.reshape(-1, 3).astype(np.float64) @ turn[:3, :3].T
+    meta = dict(scan.meta, camera=dict(scan.meta["camera"], T_world_from_cam=(
+        turn @ np.asarray(scan.meta["camera"]["T_world_from_cam"], dtype=np.float64)).tolist()))
+    return dataclasses.replace(scan, points=points.astype(np.float32).reshape(scan.points.shape), meta=meta)
 
 
 def _unorganized_auto(scan, flat: np.ndarray, cam_from_world: np.ndarray):
