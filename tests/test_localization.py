@@ -209,6 +209,25 @@ def test_randomized_simulated_tray_matches_its_recorded_truth():
     assert outline_distance(detection.inner_polygon_xy, truth["inner_rim_polygon_xy"]) < 0.01
 
 
+def test_one_real_bin_filling_the_view_gets_one_outline_at_any_angle(phoxi_dir):
+    """The three real scans show one bin from one camera, filling the view, with parts against its walls: each scan,
+    as given and turned by 30 degrees about z (the outline turned back), gives an outline within 2 cm of the first
+    scan's. Detection version 8 put phoxi_2's 17 cm off when turned: parts along a wall cover the floor strip there,
+    and the hull of the floor seen at wall level stopped short of the wall."""
+    from scipy.spatial.transform import Rotation
+
+    from binseg.io.layout import read_phoxi_scans
+
+    scans = read_phoxi_scans(phoxi_dir)
+    reference = detect_bin(scans[0].points).inner_polygon_xy
+    for scan in scans:
+        for degrees in (0, 30):
+            turn = Rotation.from_euler("z", degrees, degrees=True).as_matrix()
+            turned = (scan.points.reshape(-1, 3) @ turn.T).astype(np.float32).reshape(scan.points.shape)
+            outline = detect_bin(turned).inner_polygon_xy @ turn[:2, :2]
+            assert outline_distance(outline, reference) < 0.02, (scan.name, degrees)
+
+
 @pytest.mark.parametrize("index", [0, 1, 2])
 def test_real_bin_filling_the_view_is_found_around_its_parts(phoxi_dir, index):
     """The real PhoXi bins fill the view and parts cover much of the floor: the interior must hold the

@@ -47,8 +47,9 @@ MAX_PLANES = 10
 #: replaces the outline where it explains them (_boxy_outline); 6: the floor's level from its lowest layer of
 #: patch medians (_patch_floor_level); 7: a second try where the first finds no bin or an unsure one, with wide
 #: unseen patches at their border's highest height (SECOND_TRY_CONFIDENCE); 8: a cell lies below a basin's floor
-#: where its highest point does, not its mean (_basin_floor).
-DETECTION_VERSION = 8
+#: where its highest point does, not its mean (_basin_floor); 9: a bin filling the view is outlined by the hull of
+#: its interior and what lies below the rim next to it (_outline).
+DETECTION_VERSION = 9
 #: interior_mask keeps what lies no lower than this below the floor (metres), or FLOOR_CUT_SIGMAS times the
 #: scan's noise when that is more.
 FLOOR_CUT, FLOOR_CUT_SIGMAS = 0.005, 3.0
@@ -1138,8 +1139,16 @@ def _outline(points: np.ndarray, coarse: Grid, region: np.ndarray, plane: np.nda
     if touches_edge and coverage < MIN_RIM_COVERAGE:
         # The walls leave the view before a rim comes (a bin filling the view): the rim edges found are the
         # tops of the walls where the view ends, no outline. The interior at the wall level is.
-        # Parts split it: its convex hull (bins are convex) holds them.
-        polygon = _mask_outline(interior, grid)
+        # Parts split it: its convex hull (bins are convex) holds them. Parts lying along a wall can cover every
+        # floor cell there, so the hull takes in what lies below the rim next to the interior too: parts lower
+        # than the rim, up to the walls that reach it.
+        with np.errstate(invalid="ignore"):
+            below_rim = np.isfinite(above) & (raw_above < rim - margin)
+        num_b, labels_b = cv2.connectedComponents(below_rim.view(np.uint8), connectivity=4)
+        keep = np.zeros(num_b, bool)
+        keep[np.unique(labels_b[interior & below_rim])] = True
+        keep[0] = False
+        polygon = _mask_outline(interior | keep[labels_b], grid)
     return _Outline(polygon=polygon, rim_height=rim, rim_coverage=coverage, pixel=fine_pixel,
                     interior_low=interior, grid=grid, rim_points=rim_points)
 
