@@ -54,7 +54,8 @@ def main() -> None:
 
     segmenter = Segmenter.load(args.model, backend=args.backend, localize=args.localize,
                                decision_margin=args.decision_margin, track_bin=args.track,
-                               refine_edges=args.refine_edges, height_prior=args.height_prior)
+                               refine_edges=args.refine_edges, height_prior=args.height_prior,
+                               align_grid=args.align_grid)
     scans = read_dataset_scans(args.data)
     if args.turn:
         scans = [_turned(scan, args.turn) for scan in scans]

@@ -7,7 +7,8 @@ with the ratios loaded / idle and new / old.
 
     .venv/bin/python benchmarks/segment.py [--model M] [--repeats 20] [--load-repeats 100] [--skip-fcn]
         [--skip-load]
-    (columns: ' detect' finds the bin in every scan, ' plain' leaves the edge points unrefined)
+    (columns: ' detect' finds the bin in every scan, ' plain' leaves the edge points unrefined, ' axes' projects on
+    the world's axes instead of along the bin)
 """
 
 from __future__ import annotations
@@ -122,8 +123,11 @@ def main() -> None:
         # The default tracks the bin (a detection in the first scan, a check in each later one); "detect" finds
         # it afresh in every scan (track_bin=False), as a scan of a new cell or a moved bin costs.
         # " plain": every point its pixel's label (refine_edges=False), for what the edge refinement costs.
-        for name, track, refine in (("", True, True), (" detect", False, True), (" plain", True, False)):
-            segmenter = Segmenter.load(args.model, backend=backend, track_bin=track, refine_edges=refine)
+        # " axes": the grid on the world's axes (align_grid=False), for what turning the scan along its bin costs.
+        for name, track, refine, align in (("", True, True, True), (" detect", False, True, True),
+                                           (" plain", True, False, True), (" axes", True, True, False)):
+            segmenter = Segmenter.load(args.model, backend=backend, track_bin=track, refine_edges=refine,
+                                       align_grid=align)
             results[backend + name] = time_segmenter(segmenter, points, args.repeats)
     info = segmenter.info
     print(f"model: {info.get('arch')} {info.get('hyper')} frame {segmenter.preprocess_config.frame_size}, "
@@ -138,6 +142,11 @@ def main() -> None:
         print(f"{backend}: whole pipeline {total:.1f} ms = {total / PAPER_MS:.2f}x the paper's 80 ms network-only "
               f"GPU time (target < 100 ms on this CPU: {'met' if total < 100 else 'NOT met'})")
     print(f"localization (as the model recommends): {'on' if segmenter.localize else 'off'}")
+    for backend in ("torch", "onnx"):
+        aligned, axes = results[backend], results[backend + " axes"]
+        print(f"{backend}: the grid along the bin (the default) / on the world's axes: turn "
+              f"{aligned.get('turn', 0.0):.1f} ms, whole pipeline {aligned['segment_total']:.1f} / "
+              f"{axes['segment_total']:.1f} ms = {aligned['segment_total'] / axes['segment_total']:.2f}x")
     for backend in ("torch", "onnx"):
         refined, plain = results[backend], results[backend + " plain"]
         print(f"{backend}: edge points refined (the default) / every point its pixel's label: back to points "

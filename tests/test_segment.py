@@ -492,9 +492,12 @@ def test_a_floor_input_model_sees_heights_above_the_located_floor_with_or_withou
     for result, network_input in zip(results.values(), inputs):
         reference = result.prepared.height_reference
         assert reference["floor"] == "located"
-        np.testing.assert_allclose(reference["floor_plane"], located.floor_plane)
+        # The grid's frame is turned along the bin where the interior is imposed (Segmentation.turn).
+        in_grid = (lambda plane: plane) if result.turn is None else result.turn.plane
+        assert (result.turn is not None) == (result.region is not None)
+        np.testing.assert_allclose(reference["floor_plane"], in_grid(located.floor_plane))
         # Independently: the scene's true floor plane, 0 at the floor cells, in 10 cm units elsewhere.
-        a, b, c, d = bin_truth(scene)["floor_plane"]
+        a, b, c, d = in_grid(bin_truth(scene)["floor_plane"])
         grid, framing = result.prepared.depth_map.grid, result.prepared.framing
         xs, ys = grid.cell_centres()
         above_truth = (result.prepared.filled - (-(a * xs[None, :] + b * ys[:, None] + d) / c)) / 0.1

@@ -580,17 +580,19 @@ def test_bin_view_frames_a_scan_as_segment_does_and_ignores_what_segment_makes_b
                               height_input="floor")
     located = locate_bin(points)
     assert located is not None
-    seen = segment_cloud(PointCloud(points), lambda batch: np.zeros((1, 2, 256, 256), np.float32), config,
-                         region=located).prepared
+    segmented = segment_cloud(PointCloud(points), lambda batch: np.zeros((1, 2, 256, 256), np.float32), config,
+                              region=located)
+    seen = segmented.prepared
     with np.load(frames.prepare_frame(source, config, tmp_path / "cache", view="bin")) as archive:
         np.testing.assert_array_equal(archive["frame"], seen.network_input)
         np.testing.assert_array_equal(archive["is_grid"], seen.is_grid)
         frame_labels = archive["labels"]
         assert float(archive["pixel_size"]) == seen.depth_map.grid.pixel_size
-    # By hand: each frame pixel's cell centre against the located outline (cv2's signed distance, in pixels).
+    # By hand: each frame pixel's cell centre against the located outline (cv2's signed distance, in pixels), in
+    # the grid's frame (turned along the bin, Segmentation.turn).
     xs, ys = seen.depth_map.grid.cell_centres()
     pixel = seen.depth_map.grid.pixel_size
-    polygon = (located.inner_polygon_xy / pixel).astype(np.float32).reshape(-1, 1, 2)
+    polygon = (segmented.grid_region.inner_polygon_xy / pixel).astype(np.float32).reshape(-1, 1, 2)
     centres = np.stack(np.meshgrid(xs / pixel, ys / pixel), axis=-1)
     depth = np.array([[cv2.pointPolygonTest(polygon, (float(x), float(y)), True) for x, y in row] for row in centres])
     inside = seen.framing.to_frame(depth, fill_value=-1e9)

@@ -21,6 +21,7 @@ from binseg.framing import encode_heights, fit_frame, frame_channels
 from binseg.height_prior import HeightPrior
 from binseg.projection import cloud_to_depth, fit_grid, labels_to_cells, mask_to_labels
 from binseg.projection.edges import refine_edge_labels
+from binseg.projection.turn import GridTurn, bin_turn
 from binseg.types import BACKGROUND, IGNORE, WORKPIECE, DepthMap, Framing, PointCloud
 
 
@@ -217,6 +218,9 @@ class Segmentation:
         logit got its bias; None without a region or with the prior off.
     localization : how binseg.segment found the bin of this scan: "detected", "tracked" (the bin of an earlier
         scan, verified in this one: binseg.localization.track), or None (not localized).
+    turn : the turn about z that put the bin along the grid's axes (binseg.projection.turn.GridTurn), or None: the
+        grid, cell_mask, frame_mask and prepared are then in the turned frame (grid point = turn.points(world
+        point)); region and labels are not.
     """
 
     labels: np.ndarray
@@ -231,16 +235,34 @@ class Segmentation:
     frame_logits: np.ndarray | None = None
     localization: str | None = None
     frame_prior: np.ndarray | None = None
+    turn: GridTurn | None = None
 
     @property
     def num_workpiece(self) -> int:
         return int((self.labels == WORKPIECE).sum())
 
+    def grid_points(self, points: np.ndarray) -> np.ndarray:
+        """World points in the grid's frame (turned when turn is set), to go with prepared and grid_region."""
+        return points if self.turn is None else self.turn.points(points)
+
+    @property
+    def grid_region(self):
+        """The region in the grid's frame (turned with the scan when turn is set), as drawn on the grid."""
+        return self.region if self.turn is None or self.region is None else self.turn.region(self.region)
+
+    def region_labels(self, frame_mask: np.ndarray, points: np.ndarray, *,
+                      refine_edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """frame_mask_to_region_labels of another frame mask of this scan (its world points given), as
+        segment_cloud took its own: in the grid's frame, the interior cut in the world's."""
+        world = None if self.turn is None or self.region is None else (self.region, points)
+        return frame_mask_to_region_labels(frame_mask, self.prepared, self.grid_region, self.grid_points(points),
+                                           refine_edges=refine_edges, world=world)
+
 
 def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.ndarray],
                   config: PreprocessConfig = PreprocessConfig(), *, region=None, floor_plane=None,
                   decision_margin: float = 0.0, refine_edges: bool = True,
-                  height_prior: HeightPrior = HeightPrior()) -> Segmentation:
+                  height_prior: HeightPrior = HeightPrior(), align_grid: bool = True) -> Segmentation:
     """Cloud -> labels on its points: the one inference path.
 
     predict_logits : (B, C, s, s) float32 network inputs -> (B, 2, s, s) logits (a torch model through
@@ -256,9 +278,20 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
         them in height and place (projection.edges); False: every point its cell's label, as in the paper.
     height_prior : its bias is added to the workpiece logit of the region's height-prior cells
         (binseg.height_prior.HeightPrior; bias 0: off).
+    align_grid : with a region framed on its own roi, turn the cloud and the region about z so that the bin lies
+        along the grid's axes first (binseg.projection.turn): the labels are the same points', the picture the
+        network gets is of a bin along its axes.
     """
     view = "whole view" if config.roi is None else "roi"
+    world_region, turn, turn_ms, world = region, None, {}, None
     if region is not None and config.roi is None:
+        turn = bin_turn(region) if align_grid else None
+        if turn is not None:
+            start = time.perf_counter()
+            world = (region, cloud.points)
+            cloud = PointCloud(turn.points(cloud.points), organized_shape=cloud.organized_shape, labels=cloud.labels)
+            region = turn.region(region)
+            turn_ms = {"turn": (time.perf_counter() - start) * 1e3}
         config = replace(config, roi=tuple(float(v) for v in region.roi))
         view = "bin"
     if floor_plane is None and region is not None:
@@ -277,21 +310,24 @@ def segment_cloud(cloud: PointCloud, predict_logits: Callable[[np.ndarray], np.n
     frame_mask = logits_to_frame_mask(logits[0], decision_margin, bias=bias)
     decided = time.perf_counter()
     frame_mask, cell_mask, labels = frame_mask_to_region_labels(frame_mask, prepared, region, cloud.points,
-                                                                refine_edges=refine_edges)
+                                                                refine_edges=refine_edges, world=world)
     end = time.perf_counter()
-    timings = dict(prepared.timings_ms, network=(middle - start) * 1e3, prior=(decided - middle) * 1e3,
+    timings = dict(turn_ms, **prepared.timings_ms, network=(middle - start) * 1e3, prior=(decided - middle) * 1e3,
                    back_map=(end - decided) * 1e3)
     num_missing = cloud.num_points - int(np.count_nonzero(cloud.is_valid))
     num_outside = int(np.count_nonzero(prepared.depth_map.point_cell < 0)) - num_missing
     return Segmentation(labels=labels, frame_mask=frame_mask, cell_mask=cell_mask, prepared=prepared,
-                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=region,
-                        view=view, frame_logits=logits[0], frame_prior=frame_prior)
+                        num_missing=num_missing, num_outside=num_outside, timings_ms=timings, region=world_region,
+                        view=view, frame_logits=logits[0], frame_prior=frame_prior, turn=turn)
 
 
 def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, region, points: np.ndarray, *,
-                                refine_edges: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                                refine_edges: bool = False, world=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame mask, cell mask, (N,) point labels) of a frame mask, limited to a region's interior (None: no
-    limit): cells and points outside it are background. refine_edges: see segment_cloud."""
+    limit): cells and points outside it are background. refine_edges: see segment_cloud.
+    world : (region, points) in the world's frame when region and points are turned along the bin
+        (Segmentation.turn): the points' own interior test is the world region's, so that no point outside the
+        interior a user is given (report.json's bin) is workpiece, whatever the turned outline's raster says."""
     cell_mask = frame_mask_to_cells(frame_mask, prepared)
     if region is not None:
         cell_mask = _keep_inside(region, cell_mask, prepared)
@@ -302,6 +338,7 @@ def frame_mask_to_region_labels(frame_mask: np.ndarray, prepared: Preprocessed, 
                                     decided=prepared.framing.cells_in_frame())
     if region is not None:
         # Only workpiece points can change, so only they are tested (a tenth of the points, typically).
+        region, points = (region, points) if world is None else world
         candidates = np.flatnonzero(labels == WORKPIECE)
         labels[candidates[~region.interior_mask(points[candidates])]] = BACKGROUND
     return frame_mask, cell_mask, labels

@@ -87,7 +87,8 @@ class Segmenter:
 
     def __init__(self, predict_logits, preprocess_config: PreprocessConfig, *, info: dict, backend: str,
                  cell=None, localize: bool | None = False, decision_margin: float | None = None,
-                 track_bin: bool = True, refine_edges: bool = True, height_prior: float | None = None):
+                 track_bin: bool = True, refine_edges: bool = True, height_prior: float | None = None,
+                 align_grid: bool = True):
         from binseg.localization.track import BinTracker
 
         self._predict_logits = predict_logits
@@ -108,6 +109,7 @@ class Segmenter:
         self.prior = HeightPrior.from_meta(info if "height_prior_bias" in info else info.get("meta", {}), height_prior)
         self.track_bin = bool(track_bin)
         self.refine_edges = bool(refine_edges)
+        self.align_grid = bool(align_grid)
         self._tracker, self._tracker_lock = BinTracker(), threading.Lock()
         from binseg.projection import warm_up
 
@@ -122,7 +124,8 @@ class Segmenter:
              roi: tuple[float, float, float, float] | None = None, cell=None,
              localize: bool | None = None, decision_margin: float | None = None,
              track_bin: bool = True, refine_edges: bool = True,
-             grow_frame: tuple[float, int] | None = None, height_prior: float | None = None) -> "Segmenter":
+             grow_frame: tuple[float, int] | None = None, height_prior: float | None = None,
+             align_grid: bool = True) -> "Segmenter":
         """Load a binseg checkpoint (.pt) or an exported .onnx model; None = the shipped default model.
 
         backend : "torch", "onnx" (onnxruntime on the CPU; a .pt is exported once, in memory), or "auto" (the
@@ -155,6 +158,9 @@ class Segmenter:
         height_prior : logits added to the workpiece logit of the cells that stand clear of the located floor
             inside the bin (binseg.height_prior; docs/MODEL.md, "Height prior"); 0 turns the prior off.
             None (default): the bias the model was calibrated with (`binseg calibrate --height-priors`), else 0.
+        align_grid : turn each scan about z so that its bin (located, tracked or a cell) lies along the grid's axes
+            before projecting (binseg.projection.turn; docs/MODEL.md, "A grid along the bin"); False: the world's
+            axes, as the model was trained.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -182,10 +188,11 @@ class Segmenter:
             return cls.from_loaded(load_checkpoint(path), backend=backend, num_threads=num_threads,
                                    pixel_size_rule=pixel_size_rule, roi=roi, cell=cell, localize=localize,
                                    decision_margin=decision_margin, track_bin=track_bin,
-                                   refine_edges=refine_edges, grow_frame=grow_frame, height_prior=height_prior)
+                                   refine_edges=refine_edges, grow_frame=grow_frame, height_prior=height_prior,
+                                   align_grid=align_grid)
         return cls(predict, _override(config, pixel_size_rule, roi, grow_frame), info=info, backend=backend, cell=cell,
                    localize=localize, decision_margin=decision_margin, track_bin=track_bin,
-                   refine_edges=refine_edges, height_prior=height_prior)
+                   refine_edges=refine_edges, height_prior=height_prior, align_grid=align_grid)
 
     @classmethod
     def from_loaded(cls, loaded, *, backend: str = "auto", num_threads: int | None = None,
@@ -193,7 +200,8 @@ class Segmenter:
                     roi: tuple[float, float, float, float] | None = None, cell=None,
                     localize: bool | None = None, decision_margin: float | None = None,
                     track_bin: bool = True, refine_edges: bool = True,
-                    grow_frame: tuple[float, int] | None = None, height_prior: float | None = None) -> "Segmenter":
+                    grow_frame: tuple[float, int] | None = None, height_prior: float | None = None,
+                    align_grid: bool = True) -> "Segmenter":
         """A Segmenter around a LoadedModel (binseg.network.checkpoint.load_checkpoint); options as load()."""
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -221,7 +229,7 @@ class Segmenter:
                     return predict_logits(network, batch)
         return cls(predict, _override(loaded.preprocess, pixel_size_rule, roi, grow_frame), info=info, backend=backend,
                    cell=cell, localize=localize, decision_margin=decision_margin, track_bin=track_bin,
-                   refine_edges=refine_edges, height_prior=height_prior)
+                   refine_edges=refine_edges, height_prior=height_prior, align_grid=align_grid)
 
     def segment(self, points, *, region=None, track: bool | None = None) -> Segmentation:
         """Segment one cloud.
@@ -279,8 +287,9 @@ class Segmenter:
         self.prior = replace(self.prior, bias=bias)
 
     def _decision(self) -> dict:
-        """segment_cloud's decision options, as this Segmenter was built with."""
-        return dict(decision_margin=self.decision_margin, refine_edges=self.refine_edges, height_prior=self.prior)
+        """segment_cloud's decision options (and its grid's alignment), as this Segmenter was built with."""
+        return dict(decision_margin=self.decision_margin, refine_edges=self.refine_edges, height_prior=self.prior,
+                    align_grid=self.align_grid)
 
     def _locate(self, cloud: PointCloud, track: bool):
         """(the bin of this scan or None, "tracked" | "detected")."""
@@ -407,8 +416,8 @@ def _check_margin(margin) -> float:
 
 
 def add_decision_arguments(parser) -> None:
-    """--decision-margin (default: the model's calibrated margin) and --no-refine-edges, for segment and
-    evaluate."""
+    """--decision-margin (default: the model's calibrated margin), --no-refine-edges, --no-align-grid and
+    --height-prior, for segment and evaluate."""
     parser.add_argument("--decision-margin", type=float, default=None, metavar="LOGITS",
                         help="call a pixel workpiece where its logit exceeds the background's by more than this "
                              "(default: the margin the model was calibrated with by `binseg calibrate`, else 0)")
@@ -416,6 +425,9 @@ def add_decision_arguments(parser) -> None:
                         help="give every point its pixel's label, as the paper does (default: the points of "
                              "pixels on the mask's edges take the label of the neighbouring pixels nearest them "
                              "in height)")
+    parser.add_argument("--no-align-grid", dest="align_grid", action="store_false",
+                        help="project on the world's X and Y axes (default: turned about z so that the bin lies "
+                             "along the grid, as a bin the network sees best)")
     parser.add_argument("--height-prior", type=float, default=None, metavar="LOGITS",
                         help="add this to the workpiece logit of pixels that stand clear of the located bin "
                              "floor inside the bin (0: off; default: the bias the model was calibrated with by "
@@ -524,7 +536,8 @@ def _run_segment(args) -> int:
                                roi=tuple(args.roi) if args.roi is not None else None,
                                cell=args.cell, localize=args.localize, decision_margin=args.decision_margin,
                                track_bin=args.track_bin, refine_edges=args.refine_edges,
-                               grow_frame=grow_frame_from_args(args), height_prior=args.height_prior)
+                               grow_frame=grow_frame_from_args(args), height_prior=args.height_prior,
+                               align_grid=args.align_grid)
     if recording is not None:
         return segment_recording(segmenter, recording, args.out, args)
     # The bin is located in each scan (not given as a cell or a roi, nor tracked away): say when it is unsure.

@@ -87,13 +87,11 @@ def point_margins(segmenter, cloud) -> tuple[np.ndarray, np.ndarray]:
     enough difference would make workpiece (in the frame, inside the region when there is one). The labels
     at margin m are then exactly eligible & (difference > m) for a Segmenter that does not refine edge points
     (tests check this against Segmenter; labels_at_margins covers both)."""
-    from binseg.pipeline import frame_mask_to_region_labels
-
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
     prepared = result.prepared
     difference = _difference(result, segmenter.height_prior)
     everything = np.ones(prepared.framing.frame_shape, bool)
-    eligible = frame_mask_to_region_labels(everything, prepared, result.region, cloud.points)[2] == WORKPIECE
+    eligible = result.region_labels(everything, cloud.points)[2] == WORKPIECE
     cell_difference = prepared.framing.from_frame(difference, fill_value=-np.inf).ravel()
     point_cell = prepared.depth_map.point_cell
     point_difference = np.full(len(point_cell), -np.inf, np.float32)
@@ -112,33 +110,30 @@ def labels_at_margins(segmenter, cloud, margins):
         for margin in margins:
             yield (eligible & (difference > margin)).astype(np.uint8)
         return
-    from binseg.pipeline import frame_mask_to_region_labels
-
     result = segmenter.segment(cloud, track=False)  # each scan on its own detection, as evaluate runs it
     difference = _difference(result, segmenter.height_prior)
     for margin in margins:
-        yield frame_mask_to_region_labels(difference > float(margin), result.prepared, result.region, cloud.points,
-                                          refine_edges=True)[2]
+        yield result.region_labels(difference > float(margin), cloud.points, refine_edges=True)[2]
 
 
 def labels_at_priors(segmenter, cloud, priors):
     """Yield the (N,) uint8 point labels `segment` gives the cloud with each HeightPrior of `priors`, at the
     segmenter's margin and edge refinement, from one network run."""
-    from binseg.pipeline import frame_height_prior, frame_mask_to_region_labels
+    from binseg.pipeline import frame_height_prior
 
     result = segmenter.segment(cloud, track=False)
     difference = _difference(result, 0.0)
-    cells = {}
+    cells, region = {}, result.grid_region
     for prior in priors:
         key = (prior.min_height, prior.noise_sigmas)
         if key not in cells:
-            cells[key] = None if result.region is None else frame_height_prior(result.prepared, result.region, prior)
+            cells[key] = None if region is None else frame_height_prior(result.prepared, region, prior)
         frame_prior = cells[key]
         biased = difference
         if frame_prior is not None and prior.bias:
             biased = difference + np.float32(prior.bias) * frame_prior
-        yield frame_mask_to_region_labels(biased > segmenter.decision_margin, result.prepared, result.region,
-                                          cloud.points, refine_edges=segmenter.refine_edges)[2]
+        yield result.region_labels(biased > segmenter.decision_margin, cloud.points,
+                                   refine_edges=segmenter.refine_edges)[2]
 
 
 def calibrate_margin(segmenter, sources, *, margins=MARGINS, progress: bool = False) -> Calibration:

@@ -19,7 +19,7 @@ def _run_evaluate(args) -> int:
     segmenter = Segmenter.load(args.model, backend=args.backend, num_threads=args.num_threads, cell=args.cell,
                                localize=args.localize, decision_margin=args.decision_margin,
                                refine_edges=args.refine_edges, grow_frame=grow_frame_from_args(args),
-                               height_prior=args.height_prior)
+                               height_prior=args.height_prior, align_grid=args.align_grid)
     report, worst = evaluate_model(segmenter, args.data, num_worst=args.worst, progress=not args.no_progress)
     json_path, md_path = write_report(args.out, report, worst)
     print(f"{report['num_scans']} scans: mean IoU {100 * report['mean_iou']:.2f} % (pixels), "

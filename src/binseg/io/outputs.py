@@ -43,6 +43,9 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
                    "workpiece_cells": int(result.cell_mask.sum())},
         "labels_shape": list(result.labels.shape),
         "grid": grid.to_json(),
+        # The grid (and mask.png, overlay.png) lie in the scan turned about the world z axis by this much, so that
+        # the bin lies along the grid (pipeline.segment_cloud's align_grid); 0: the world's own X and Y.
+        "grid_yaw_deg": 0.0 if result.turn is None else round(result.turn.yaw_deg, 4),
         "view": result.view,
         "framing": result.prepared.framing.to_json(),
         "empty_fraction": result.prepared.summary()["empty_fraction"],
@@ -53,7 +56,7 @@ def segmentation_outputs(points: np.ndarray, result, *, input_name: str, model_i
     if result.region is not None:
         from binseg.localization import draw_detection
 
-        overlay = draw_detection(overlay, grid, result.region)
+        overlay = draw_detection(overlay, grid, result.grid_region)
     return {
         SEGMENT_FILES["workpiece"]: ply_bytes(workpiece),
         SEGMENT_FILES["background"]: ply_bytes(background),

@@ -26,8 +26,8 @@ from binseg.types import IGNORE, PointCloud
 log = logging.getLogger(__name__)
 
 #: Bump when the cached arrays change meaning, so that old caches are not reused (2: padding_value added,
-#: spike removal before filling).
-CACHE_VERSION = 2
+#: spike removal before filling; 3: bin-view frames turned along the bin, as segment frames them).
+CACHE_VERSION = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -195,16 +195,18 @@ def prepare_frame(source: ScanSource, config: PreprocessConfig, cache_dir: Path,
         raise InputError(f"scan {source.key} has no labels; training needs labelled scans "
                          "(simulated, auto-labelled or corrected)")
     detection = locate_bin_of(scan) if uses_detection(config, view) else None
-    prepared = _preprocess_bin_view(scan, config, detection) if view == "bin" and detection is not None else None
-    if prepared is None:
+    framed = _preprocess_bin_view(scan, config, detection) if view == "bin" and detection is not None else None
+    if framed is None:
         prepared = _preprocess_whole_view(scan, config, None if detection is None else detection.floor_plane)
+    else:
+        prepared, detection = framed  # the detection in the frame's own (turned) coordinates
     if not (prepared.frame_labels != IGNORE).any():
         raise InputError(f"scan {source.key} has no labelled pixel in its frame (all labels unknown)")
     extra = {}
     if prior is not None:
         from binseg.pipeline import frame_height_prior
 
-        cells = frame_height_prior(prepared, detection, prior) if detection is not None and view == "bin" else None
+        cells = frame_height_prior(prepared, detection, prior) if framed is not None else None
         extra["prior"] = np.zeros(prepared.is_grid.shape, bool) if cells is None else cells
     atomic_write_npz(path, compress=False, frame=prepared.network_input, labels=prepared.frame_labels,
                      is_grid=prepared.is_grid, padding_value=np.float32(prepared.padding_value),
@@ -231,19 +233,24 @@ def _preprocess_bin_view(scan: layout.Scan, config: PreprocessConfig, detection)
     """The scan framed as `segment` frames it (binseg.pipeline.segment_cloud with the located bin, `detection`, as
     region): the grid covers the bin's roi, the heights are measured from its floor, and every point outside its
     interior is IGNORE, since segment labels those background whatever the network says (training on them
-    taught the network that what is high or wide is background, the table and walls around the bin). None when
-    its roi does not fit the frame: the caller frames the whole view then."""
+    taught the network that what is high or wide is background, the table and walls around the bin), the scan turned
+    so that the bin lies along the grid (binseg.projection.turn). (Preprocessed, the detection in its turned frame),
+    or None when its roi does not fit the frame: the caller frames the whole view then."""
     from dataclasses import replace
 
     from binseg.pipeline import preprocess
+    from binseg.projection.turn import bin_turn
 
-    labels = scan.flat_labels
+    labels, points = scan.flat_labels, scan.flat_points
     if labels is not None:
-        outside = ~detection.interior_mask(scan.flat_points)
+        outside = ~detection.interior_mask(points)
         labels = np.where(outside, np.uint8(IGNORE), labels).astype(labels.dtype)
+    turn = bin_turn(detection)  # segment turns the scan so that the bin lies along the grid (projection.turn)
+    if turn is not None:
+        points, detection = turn.points(points), turn.region(detection)
     try:
-        return preprocess(PointCloud(scan.flat_points, labels=labels), replace(config, roi=tuple(detection.roi)),
-                          floor_plane=detection.floor_plane)
+        return preprocess(PointCloud(points, labels=labels), replace(config, roi=tuple(detection.roi)),
+                          floor_plane=detection.floor_plane), detection
     except FrameFitError:
         return None
 
