@@ -556,7 +556,6 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
     turned by 5 degrees about the optical centre (a camera turned); the same points turned z up (flipped, moved 2 m
     up) are not, nor moved 5 cm sideways and 1 m on; a flat wall too little deep says nothing. The CLI notes it on
     stderr when such a cloud is read as z up, and not when --frame level reads it."""
-    from binseg.cli import main
     from binseg.io.camera import looks_like_camera_frame
     from binseg.io.clouds import T_UP_FROM_CAM
     from scipy.spatial.transform import Rotation
@@ -581,12 +580,21 @@ def test_looks_like_camera_frame_tells_a_camera_frame_cloud_from_a_z_up_one(tmp_
     assert not looks_like_camera_frame((bent.reshape(-1, 3) @ T_UP_FROM_CAM[:3, :3].T + [0, 0, 2.0]).reshape(60, 80, 3))
     assert not looks_like_camera_frame(depth_to_points(np.full((60, 80), 1.5, np.float32), intrinsics).reshape(60, 80, 3))
     np.save(tmp_path / "cam.npy", cloud)
+    _check_camera_frame_reading(tmp_path, capsys, evidence="the pixel grid")
+
+
+def _check_camera_frame_reading(tmp_path, capsys, *, evidence: str) -> None:
+    """`binseg project` on tmp_path/cam.npy, a camera-frame cloud: --frame auto notes it (naming the evidence) and
+    reads it as --frame level does (the same frame); --frame world notes it and leaves the floor where the camera
+    is; --frame level says nothing."""
+    from binseg.cli import main
+
     for frame, noted in (("auto", "read as --frame level"), ("world", "as --frame world asks"), ("level", None)):
         assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
                      "--out", str(tmp_path / frame)]) == 0
         err = capsys.readouterr().err
-        assert ("looks like a camera-frame cloud" in err) == (noted is not None) and (noted is None or noted in err)
-    # --frame auto read it as --frame level does: the same frame; world left the floor where the camera is.
+        assert ("looks like a camera-frame cloud" in err) == (noted is not None)
+        assert noted is None or (noted in err and evidence in err)
     auto, level, world = (np.load(tmp_path / frame / "frame.npy") for frame in ("auto", "level", "world"))
     np.testing.assert_array_equal(auto, level)
     assert not np.array_equal(auto, world)
@@ -597,7 +605,6 @@ def test_looks_like_pinhole_rays_tells_an_unorganized_camera_frame_cloud(tmp_pat
     and two whole columns), the rest shuffled. Its points still lie on the camera's pixel rays, x/z = (u - cx) / fx:
     is_camera_frame says so, and says no to the same points turned by half a degree, moved z up, or resampled (a
     random cloud of the same extent). The CLI reads it under --frame auto as --frame level reads it, with a note."""
-    from binseg.cli import main
     from binseg.io.camera import is_camera_frame, looks_like_pinhole_rays
     from binseg.io.clouds import T_UP_FROM_CAM
     from scipy.spatial.transform import Rotation
@@ -617,14 +624,7 @@ def test_looks_like_pinhole_rays_tells_an_unorganized_camera_frame_cloud(tmp_pat
     resampled = rng.uniform(kept.min(axis=0), kept.max(axis=0), kept.shape)
     assert not looks_like_pinhole_rays(resampled)
     np.save(tmp_path / "cam.npy", kept)
-    for frame, noted in (("auto", "read as --frame level"), ("world", "as --frame world asks"), ("level", None)):
-        assert main(["project", str(tmp_path / "cam.npy"), "--frame", frame, "--pixel-size", "5", "--frame-size", "64",
-                     "--out", str(tmp_path / frame)]) == 0
-        err = capsys.readouterr().err
-        assert ("pixel rays" in err) == (noted is not None) and (noted is None or noted in err)
-    auto, level, world = (np.load(tmp_path / frame / "frame.npy") for frame in ("auto", "level", "world"))
-    np.testing.assert_array_equal(auto, level)
-    assert not np.array_equal(auto, world)
+    _check_camera_frame_reading(tmp_path, capsys, evidence="pixel rays")
 
 
 def test_level_transform_takes_the_support_under_a_larger_tilted_face():
