@@ -360,3 +360,28 @@ def test_close_view_moves_the_camera_in_and_draws_nothing():
         assert view["close_view"] is False and close["close_view"] is True
         assert max(near + 0.01, 0.45 * low) - 1e-6 <= close["standoff"] <= max(near + 0.02, 0.8 * low) + 1e-6
         assert close["standoff"] < view["standoff"]
+
+
+def test_far_returns_let_the_room_beyond_the_working_range_come_back_and_draw_nothing():
+    """far_returns is never drawn (a scene without it equals one fixed to no, point for point) and, fixed to yes,
+    lets a RealSense-like sensor (working range 0.3-3 m) return the room beyond 3 m: more points, some deeper than
+    3 m along the optical axis, none beyond 10 m, and the factor and range recorded."""
+    from binseg.simulation.scene import FAR_RETURN_RANGE
+
+    fixed = {"scene_kind": "bin", "sensor": "realsense", "support": "table", "support_height": 0.9,
+             "standoff": 2.4, "tilt_deg": 28.0, "close_view": False}
+    common = dict(workpiece="washer", num_parts=3, resolution=64, scans_per_scene=1, randomize=True, seed=11)
+    plain, = simulate_scene(**common, factors=fixed)
+    same, = simulate_scene(**common, factors={**fixed, "far_returns": False})
+    far, = simulate_scene(**common, factors={**fixed, "far_returns": True})
+    np.testing.assert_array_equal(plain.points, same.points)
+    assert plain.meta["factors"]["far_returns"] is False and far.meta["factors"]["far_returns"] is True
+    assert far.meta["noise"]["depth_range"] == [0.3, FAR_RETURN_RANGE] == [0.3, 10.0]
+    pose = np.asarray(far.meta["camera"]["T_world_from_cam"])
+    # Depth along the optical axis, as the sensor's range counts it.
+    depth = {name: (scan.points.reshape(-1, 3) - pose[:3, 3]) @ pose[:3, 2] for name, scan in
+             (("plain", plain), ("far", far))}
+    seen = {name: np.isfinite(d) for name, d in depth.items()}
+    assert seen["far"].sum() > seen["plain"].sum()
+    assert depth["plain"][seen["plain"]].max() <= 3.0 + 1e-3
+    assert 3.0 < depth["far"][seen["far"]].max() <= FAR_RETURN_RANGE + 1e-3

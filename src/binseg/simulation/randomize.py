@@ -75,6 +75,9 @@ FACTORS = {
     "robot": Factor("bool", (False, True), "40 %", "a robot gripper and forearm over the bin"),
     "sensor": Factor("choice", tuple(SENSORS), "one whose working range fits the bin",
                      "sensor model: field of view, range, noise"),
+    "far_returns": Factor("bool", (False, True), "no (never drawn)",
+                          "the sensor also returns depth beyond its working range, out to 10 m (scene.FAR_RETURN_RANGE: a "
+                          "long-range stereo or time-of-flight camera that sees the room around the cell)"),
     "standoff": Factor("float", (0.2, 4.0), "0.5-2.5 m within the sensor's range, bin in view",
                        "distance from the camera to the aim point, m", per_scan=True),
     "tilt_deg": Factor("float", (0.0, 60.0), "0-30", "optical axis from straight down, degrees", per_scan=True),
@@ -347,6 +350,7 @@ def plan_scene(*, seed: int, fixed: dict | None = None, bin=None, bin_units: str
     sensor_draw = str(feasible[int(sensor_rng.integers(len(feasible)))]) if feasible else \
         max(ranges, key=lambda name: ranges[name][1])
     sensor_name = pick("sensor", sensor_draw)
+    pick("far_returns", False)  # never drawn: seeds keep their scenes (scene.simulate_scene applies it)
     low, high = ranges[sensor_name]
     standoff_range = (min(low, high), high)
     surroundings = {"support": {"kind": support.kind, "top_z": round(support.top_z, 6),

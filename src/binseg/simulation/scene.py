@@ -11,6 +11,7 @@ where the sensor returned nothing.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,9 @@ def _version() -> str:
 
 #: Floor shown around the bin in the region of interest, metres.
 ROI_MARGIN = 0.03
+#: Metres out to which a scene with the far_returns factor returns depth (randomize.FACTORS): a RealSense D415 or a
+#: time-of-flight camera sees the room's floor and walls far beyond the range it is precise in.
+FAR_RETURN_RANGE = 10.0
 
 
 def bin_roi_xy(bin: Bin, margin: float = ROI_MARGIN) -> list[float]:
@@ -246,6 +250,8 @@ def simulate_scene(*, bin: str | Path | Bin | None = None, workpiece: str | Path
 
         plan = plan_scene(seed=seed, fixed=factors, bin=bin, bin_units=bin_units or "auto")
         noise_model = resolve_noise(noise if noise is not None else plan.sensor.name)
+        if plan.factors.get("far_returns"):
+            noise_model = replace(noise_model, depth_range=(noise_model.depth_range[0], FAR_RETURN_RANGE))
     else:
         plan = _fixed_plan(resolve_bin("euro_quarter" if bin is None else bin, units=bin_units or "m"))
         noise_model = resolve_noise("phoxi" if noise is None else noise)
