@@ -536,3 +536,41 @@ def test_segment_notes_a_scan_with_no_bin_or_an_unsure_one_and_names_binseg_cell
     assert "unsure (confidence 0.23)" in detection_note(unsure)
     assert detection_note(dict(report, bin=dict(unsure["bin"], source="cell"))) is None
     assert detection_note(dict(report, bin=dict(unsure["bin"], source="tracked"))) is None
+
+
+def test_a_wide_view_with_no_bin_is_framed_where_the_camera_looks(tmp_path):
+    """No bin in view, and a view so wide (a 2.4 m floor, as a long-range sensor sees the room) that the whole of it
+    would take 10 mm pixels: the 1.008 m around the view centre is framed at 4 mm instead. The boxes there are
+    workpiece (the height rule), the box 1 m off is outside the grid and background. A 0.8 m view is framed whole
+    as before."""
+    from dataclasses import replace
+
+    from binseg.segment import CENTRE_PIXEL
+
+    model = save_height_rule_checkpoint(tmp_path / "rule256.pt", replace(PREPROCESS, frame_size=256,
+                                                                           pixel_size_rule="auto"))
+    segmenter = Segmenter.load(model, localize=True, track_bin=False)
+
+    def floor_with_boxes(half: float, boxes) -> tuple[np.ndarray, np.ndarray]:
+        xs = np.arange(-half, half, 0.004)
+        x, y = np.meshgrid(xs, xs)
+        z = np.zeros_like(x)
+        truth = np.zeros(x.shape, bool)
+        for cx, cy in boxes:
+            on = (np.abs(x - cx) < 0.05) & (np.abs(y - cy) < 0.05)
+            z[on], truth[on] = 0.1, True
+        return np.column_stack([x.ravel(), y.ravel(), z.ravel()]).astype(np.float32), truth.ravel()
+
+    points, truth = floor_with_boxes(1.2, [(0.0, 0.0), (0.2, -0.15), (1.0, 1.0)])
+    result = segmenter.segment(points)
+    assert result.region is None and result.view.startswith("the 1.008 m around where the camera looks")
+    assert result.prepared.depth_map.grid.pixel_size == CENTRE_PIXEL
+    near = (np.abs(points[:, 0]) < 0.4) & (np.abs(points[:, 1]) < 0.4)
+    # The boxes' edge cells straddle box and floor (4 mm points on a 4 mm grid): the rest agrees with the truth.
+    assert np.mean((result.labels[near] == WORKPIECE) == truth[near]) > 0.98
+    centres = (np.abs(points[:, 0]) < 0.04) & (np.abs(points[:, 1]) < 0.04)
+    assert np.all(result.labels[centres] == WORKPIECE)
+    far_box = truth & (points[:, 0] > 0.9)
+    assert far_box.any() and not result.labels[far_box].any() and result.num_outside > 0
+    small, _ = floor_with_boxes(0.4, [(0.0, 0.0)])
+    assert segmenter.segment(small).view == "whole view"

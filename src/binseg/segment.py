@@ -45,6 +45,11 @@ from binseg.projection.grid import PIXEL_SIZE_CHOICES
 from binseg.pipeline import Segmentation, segment_cloud
 from binseg.types import PointCloud
 
+#: A scan with no bin found whose whole view needs pixels coarser than this (metres) is framed on its view centre
+#: at CENTRE_PIXEL instead (Segmenter._segment_view_centre).
+CENTRE_MIN_PIXEL = 0.005
+CENTRE_PIXEL = 0.004
+
 #: The model trained by `make model` and shipped inside the package.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.pt"
 BACKENDS = ("auto", "torch", "onnx")
@@ -260,6 +265,12 @@ class Segmenter:
         floor_plane = None  # the region's own floor serves when there is a region
         if region is None and located is not _NOT_TRIED and located is not None:
             floor_plane = located.floor_plane
+        if imposes_interior and region is None and located is None:
+            centred = self._segment_view_centre(cloud, config)
+            if centred is not None:
+                timings = dict(timings, **centred.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
+                return replace(centred, labels=centred.labels.reshape(leading_shape), timings_ms=timings,
+                               localization=localization)
         try:
             result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
                                    **self._decision())
@@ -315,6 +326,33 @@ class Segmenter:
         rows, cols = result.prepared.framing.frame_shape
         return replace(result, view=f"the centre {cols * largest:g} x {rows * largest:g} m of the located bin (it does "
                                     "not fit the frame)")
+
+    def _segment_view_centre(self, cloud: PointCloud, config: PreprocessConfig) -> Segmentation | None:
+        """A scan in which no bin was found, whose whole view would take pixels coarser than CENTRE_MIN_PIXEL
+        (a long-range sensor that sees the room around the cell): the window of the frame's side at
+        CENTRE_PIXEL around where the camera looks, where its bin is (cells beyond it are background). The network
+        knows bins at 2-4 mm pixels; at 8-10 mm a bin under the room's floor and walls is a few cells across.
+        None: the whole view is framed as it is."""
+        from binseg.localization.bin import view_centre
+        from binseg.projection.grid import fit_grid
+
+        try:
+            whole = fit_grid(cloud.points, pixel_size=config.pixel_size, frame_size=config.frame_size,
+                             rule=config.pixel_size_rule, finite=cloud.is_valid)
+        except (FrameFitError, GridSizeError):
+            whole = None
+        if whole is not None and whole.pixel_size <= CENTRE_MIN_PIXEL:
+            return None
+        centre = view_centre(cloud.points if cloud.organized_shape is None
+                             else cloud.points.reshape(*cloud.organized_shape, 3))
+        # A few cells short of the frame: the grid starts on a whole cell, so a window of exactly the frame's side
+        # would need one cell more and take the next pixel size.
+        half = (config.frame_size - 4) * CENTRE_PIXEL / 2
+        window = (float(centre[0] - half), float(centre[0] + half), float(centre[1] - half), float(centre[1] + half))
+        result = segment_cloud(cloud, self._predict_logits, replace(config, roi=window), **self._decision())
+        return replace(result, view=f"the {2 * half:g} m around where the camera looks (no bin was found, and the "
+                                    "whole view would take pixels coarser than "
+                                    f"{CENTRE_MIN_PIXEL * 1000:g} mm)")
 
     def _segment_wide_view(self, cloud: PointCloud, config: PreprocessConfig, located) -> Segmentation:
         """A view wider than the frame holds (a wide sensor far away): the located bin (a BinDetection, or

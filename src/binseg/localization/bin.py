@@ -413,6 +413,12 @@ def _check_points(points) -> np.ndarray:
     return points
 
 
+def view_centre(points: np.ndarray) -> np.ndarray:
+    """(2,) XY where the sensor looks (see _view_centre) of (N, 3) or organized (H, W, 3) points."""
+    points = _check_points(points)
+    return _view_centre(points, _subsample(points, MAX_DETECTION_POINTS))
+
+
 def _view_centre(points: np.ndarray, sample: np.ndarray) -> np.ndarray:
     """(2,) XY where the sensor looks: the measured point nearest the image centre of an organized
     (H, W, 3) cloud (the optical axis; a camera is aimed at its bin), else the median of the points."""
