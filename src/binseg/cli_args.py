@@ -28,8 +28,8 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
                        help="world: z already up; camera: camera-frame cloud looking down (distance becomes "
                             "height); level: a camera-frame cloud from a tilted sensor without extrinsics, turned "
                             "so that its table or floor is level; auto: camera for depth images without "
-                            "extrinsics, level for clouds in their camera's frame (an organized one by its pixel grid, an "
-                            "unorganized one by its points on the pixel rays), else world (default)")
+                            "extrinsics, level for clouds in their camera's frame (an organized one by its pixel "
+                            "grid, an unorganized one by its points on the pixel rays), else world (default)")
     group.add_argument("--depth-scale", type=float, default=0.001, help="metres per count of a 16-bit depth PNG")
 
 

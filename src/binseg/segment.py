@@ -164,8 +164,8 @@ class Segmenter:
             inside the bin (binseg.height_prior; docs/MODEL.md, "Height prior"); 0 turns the prior off.
             None (default): the bias the model was calibrated with (`binseg calibrate --height-priors`), else 0.
         align_grid : turn each scan about z so that its bin (located, tracked or a cell) lies along the grid's axes
-            before projecting (binseg.projection.turn; docs/MODEL.md, "A grid along the bin"); False: the world's
-            axes, as the model was trained.
+            before projecting (binseg.projection.turn; docs/MODEL.md, "Turned bins"); False: the world's axes,
+            as the shipped weights were trained.
         """
         _check_options(backend, num_threads)
         num_threads = num_threads or default_num_threads()
@@ -265,28 +265,28 @@ class Segmenter:
         floor_plane = None  # the region's own floor serves when there is a region
         if region is None and located is not _NOT_TRIED and located is not None:
             floor_plane = located.floor_plane
-        if imposes_interior and region is None and located is None:
-            centred = self._segment_view_centre(cloud, config)
-            if centred is not None:
-                timings = dict(timings, **centred.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
-                return replace(centred, labels=centred.labels.reshape(leading_shape), timings_ms=timings,
-                               localization=localization)
+        # No bin in a view too wide for fine pixels: where the camera looks (None: the whole view, as below).
+        result = self._segment_view_centre(cloud, config) if imposes_interior and region is None and located is None \
+            else None
+        if result is None:
+            result = self._segment_with(cloud, config, region, located, floor_plane)
+        timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
+        return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
+                       localization=localization)
+
+    def _segment_with(self, cloud: PointCloud, config: PreprocessConfig, region, located, floor_plane) -> Segmentation:
+        """segment_cloud with the region (or the whole view), and the fallbacks of a frame the grid does not fit."""
         try:
-            result = segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
-                                   **self._decision())
+            return segment_cloud(cloud, self._predict_logits, config, region=region, floor_plane=floor_plane,
+                                 **self._decision())
         except GridSizeError as error:
             raise GridSizeError(_model_frame_message(error, config)) from None
         except FrameFitError as error:
             if region is not None and region is located:
-                result = self._segment_large_bin(cloud, config, located)
-            elif region is not None or config.roi is not None:
+                return self._segment_large_bin(cloud, config, located)
+            if region is not None or config.roi is not None:
                 raise FrameFitError(_model_frame_message(error, config)) from None
-            else:
-                result = self._segment_wide_view(cloud, config,
-                                                 _located_bin(cloud) if located is _NOT_TRIED else located)
-        timings = dict(timings, **result.timings_ms, segment_total=(time.perf_counter() - start) * 1e3)
-        return replace(result, labels=result.labels.reshape(leading_shape), timings_ms=timings,
-                       localization=localization)
+            return self._segment_wide_view(cloud, config, _located_bin(cloud) if located is _NOT_TRIED else located)
 
     @property
     def height_prior(self) -> float:

@@ -172,39 +172,50 @@ def check_image_size(path: Path) -> None:
     size is read from the header itself (PNG IHDR, the first TIFF or BigTIFF directory's ImageWidth and
     ImageLength): imaging libraries allocate the claimed size first. A header this cannot parse is left to the
     decoder, whose own error then applies."""
-    import struct
-
     with open(path, "rb") as file:
         head = file.read(16)
-        size = None
-        if head[:8] == b"\x89PNG\r\n\x1a\n":
-            chunk = head[8:16] + file.read(8)
-            if chunk[4:8] == b"IHDR":
-                size = struct.unpack(">II", chunk[8:16])
-        elif head[:2] in (b"II", b"MM"):
-            order = "<" if head[:2] == b"II" else ">"
-            version = struct.unpack(order + "H", head[2:4])[0]
-            big = version == 43
-            if version in (42, 43):
-                offset = struct.unpack(order + ("Q" if big else "I"), head[8:16] if big else head[4:8])[0]
-                file.seek(offset)
-                count_format, entry_size = (order + "Q", 20) if big else (order + "H", 12)
-                count_bytes = file.read(struct.calcsize(count_format))
-                if len(count_bytes) == struct.calcsize(count_format):
-                    count = min(struct.unpack(count_format, count_bytes)[0], 4096)
-                    entries = file.read(count * entry_size)
-                    found = {}
-                    for start in range(0, len(entries) - entry_size + 1, entry_size):
-                        tag, kind = struct.unpack(order + "HH", entries[start:start + 4])
-                        value = entries[start + (12 if big else 8):start + entry_size]
-                        if tag in (256, 257) and kind in (3, 4, 16):
-                            found[tag] = struct.unpack(order + {3: "H", 4: "I", 16: "Q"}[kind],
-                                                       value[:{3: 2, 4: 4, 16: 8}[kind]])[0]
-                    if 256 in found and 257 in found:
-                        size = (found[256], found[257])
+        size = _png_size(head, file) if head[:8] == b"\x89PNG\r\n\x1a\n" else \
+            _tiff_size(head, file) if head[:2] in (b"II", b"MM") else None
     if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
         raise InputError(f"{path} claims a {size[0]} x {size[1]} image, more than the {MAX_IMAGE_PIXELS:,} pixels "
                          "of any depth sensor; the file is corrupt or not a scan")
+
+
+def _png_size(head: bytes, file) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR chunk, which follows the signature (head: the first 16 bytes)."""
+    import struct
+
+    chunk = head[8:16] + file.read(8)
+    return struct.unpack(">II", chunk[8:16]) if chunk[4:8] == b"IHDR" and len(chunk) == 16 else None
+
+
+#: TIFF field types that ImageWidth and ImageLength come in: SHORT, LONG, LONG8 (BigTIFF), as struct formats.
+_TIFF_INTEGERS = {3: "H", 4: "I", 16: "Q"}
+
+
+def _tiff_size(head: bytes, file) -> tuple[int, int] | None:
+    """(ImageWidth, ImageLength) from the first directory of a classic (42) or BigTIFF (43) file."""
+    import struct
+
+    order = "<" if head[:2] == b"II" else ">"
+    version = struct.unpack(order + "H", head[2:4])[0]
+    if version not in (42, 43):
+        return None
+    big = version == 43
+    file.seek(struct.unpack(order + "Q", head[8:16])[0] if big else struct.unpack(order + "I", head[4:8])[0])
+    count_format, entry_size, value_at = (order + "Q", 20, 12) if big else (order + "H", 12, 8)
+    count_bytes = file.read(struct.calcsize(count_format))
+    if len(count_bytes) != struct.calcsize(count_format):
+        return None
+    count = min(struct.unpack(count_format, count_bytes)[0], 4096)
+    entries = file.read(count * entry_size)
+    found = {}
+    for start in range(0, len(entries) - entry_size + 1, entry_size):
+        tag, kind = struct.unpack(order + "HH", entries[start:start + 4])
+        if tag in (256, 257) and kind in _TIFF_INTEGERS:
+            value = entries[start + value_at:start + entry_size]
+            found[tag] = struct.unpack(order + _TIFF_INTEGERS[kind], value[:struct.calcsize(_TIFF_INTEGERS[kind])])[0]
+    return (found[256], found[257]) if 256 in found and 257 in found else None
 
 
 def _read_tiff(path: Path, depth_scale: float) -> np.ndarray:

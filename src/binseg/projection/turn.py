@@ -3,7 +3,7 @@
 The projection grid is axis-aligned in the world's XY. A bin at 30 degrees to it has walls that are staircases of
 cells and a bounding box up to 1.4 times its own, so the network sees it unlike the straight walls it sees of a
 bin along the axes (the real scans turned by 30 degrees, the same detection turned with them: 95.93 -> 93.45 % on
-phoxi_0; docs/MODEL.md, "A grid along the bin"). The labels belong to the points, so turning the points and the
+phoxi_0; docs/MODEL.md, "Turned bins"). The labels belong to the points, so turning the points and the
 region before projecting changes nothing but the picture the network gets.
 """
 
@@ -44,30 +44,24 @@ class GridTurn:
     def plane(self, plane) -> np.ndarray:
         """(a, b, c, d) of a world plane in the grid's frame: the normal turns, d stays (the turn's axis passes
         through the origin)."""
-        return _turned_plane(plane, self.rotation)
+        plane = np.asarray(plane, dtype=np.float64)
+        return np.concatenate([self.rotation @ plane[:3], plane[3:]])
 
     def region(self, region):
         """A bin interior (binseg.localization's BinDetection or Cell) in the grid's frame: its outlines and
         planes turned, its roi the turned interior outline's bounds with the region's own margin."""
-        rotation = self.rotation
-        inner = np.asarray(region.inner_polygon_xy, dtype=np.float64) @ rotation[:2, :2].T
-        low, high = inner.min(axis=0), inner.max(axis=0)
+        turn_xy = self.rotation[:2, :2].T
         old = np.asarray(region.inner_polygon_xy, dtype=np.float64)
+        inner = old @ turn_xy
+        low, high = inner.min(axis=0), inner.max(axis=0)
         x0, x1, y0, y1 = region.roi
         margin = max(old[:, 0].min() - x0, x1 - old[:, 0].max(), old[:, 1].min() - y0, y1 - old[:, 1].max(), 0.0)
         return replace(region, inner_polygon_xy=inner,
-                       floor_polygon_xy=np.asarray(region.floor_polygon_xy, dtype=np.float64) @ rotation[:2, :2].T,
-                       floor_plane=_turned_plane(region.floor_plane, rotation),
-                       support_plane=None if region.support_plane is None else _turned_plane(region.support_plane,
-                                                                                               rotation),
+                       floor_polygon_xy=np.asarray(region.floor_polygon_xy, dtype=np.float64) @ turn_xy,
+                       floor_plane=self.plane(region.floor_plane),
+                       support_plane=None if region.support_plane is None else self.plane(region.support_plane),
                        roi=(float(low[0] - margin), float(high[0] + margin), float(low[1] - margin),
                             float(high[1] + margin)))
-
-
-def _turned_plane(plane, rotation: np.ndarray) -> np.ndarray:
-    """(a, b, c, d) of a plane after the points turn about an axis through the origin: the normal turns, d stays."""
-    plane = np.asarray(plane, dtype=np.float64)
-    return np.concatenate([rotation @ plane[:3], plane[3:]])
 
 
 def bin_turn(region) -> GridTurn | None:
