@@ -104,10 +104,7 @@ def train(*, data: list[Path], out: Path, preprocess: PreprocessConfig | None = 
         from binseg.network.checkpoint import load_checkpoint
 
         start = load_checkpoint(Path(config.init_from), arch=config.arch)
-        if start.hyper != hyper:
-            raise InputError(f"--init-from {config.init_from} has hyperparameters {start.hyper}, this run "
-                             f"{hyper}; pass the same --base-channels / --hyper")
-        module.model.load_state_dict(_start_state(start, channels, config.init_from))
+        module.model.load_state_dict(_start_state(start, channels, config.init_from, hyper, config.seed))
         # A model fine-tuned from one that recommends localizing the bin (the shipped model) recommends it too.
         if start.meta.get("localize"):
             inherited_meta["localize"] = True
@@ -171,20 +168,38 @@ def _training_prior(config: TrainConfig, view: str):
     return prior
 
 
-def _start_state(start, channels: tuple[str, ...], init_from: Path) -> dict:
-    """The --init-from model's weights for this run's input channels: the same, or a height-only model's
-    first convolution widened by zero weights for the slope (the widened model's logits are the old model's
-    until training moves them)."""
+def _start_state(start, channels: tuple[str, ...], init_from: Path, hyper: dict, seed: int) -> dict:
+    """The --init-from model's weights for this run's input channels and width: the same; or a height-only
+    model's first convolution widened by zero weights for the slope; or a U-Net grown to more base channels
+    (binseg.network.widen). Either way the run's network starts with the old model's logits."""
     from binseg.network.build import widen_input
 
+    state = start.model.state_dict()
+    if start.hyper != hyper:
+        state = _wider_state(start, state, init_from, hyper, seed)
     own = start.preprocess.input_channels
     if own == channels:
-        return start.model.state_dict()
+        return state
     if channels[:len(own)] != own:
         raise InputError(f"--init-from {init_from} takes input channels {','.join(own)}, this run "
                          f"{','.join(channels)}; pass --input-channels {','.join(own)}, or start from a model "
                          "with fewer channels")
-    return widen_input(start.model.state_dict(), arch=start.arch, in_channels=len(channels))
+    return widen_input(state, arch=start.arch, in_channels=len(channels))
+
+
+def _wider_state(start, state: dict, init_from: Path, hyper: dict, seed: int) -> dict:
+    """The U-Net of --init-from grown to this run's base channels; any other change of hyperparameters is
+    refused."""
+    from binseg.network.widen import widen_unet
+
+    others = {key: value for key, value in hyper.items() if key != "base_channels"}
+    own_others = {key: value for key, value in start.hyper.items() if key != "base_channels"}
+    if start.arch != "unet" or others != own_others or hyper["base_channels"] < start.hyper["base_channels"]:
+        raise InputError(f"--init-from {init_from} has hyperparameters {start.hyper}, this run {hyper}; pass the "
+                         "same --hyper, or only more --base-channels for a U-Net (it is widened)")
+    log.info("widening --init-from %s from %d to %d base channels", init_from, start.hyper["base_channels"],
+             hyper["base_channels"])
+    return widen_unet(state, old_hyper=start.hyper, base_channels=hyper["base_channels"], seed=seed)
 
 
 def _restrict_to_cell(train_sources, val_sources, preprocess: PreprocessConfig, cell_path: Path):
