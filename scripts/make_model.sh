@@ -7,7 +7,7 @@ BINSEG=${BINSEG:-.venv/bin/binseg}
 DATA=${DATA:-data/model}
 WORKERS=${WORKERS:-2}
 SCANS=${SCANS:-30}          # scans per training dataset (one bin and one workpiece type per dataset)
-STEP=${1:-all}              # wide (stage 15, an option) | prior | frame288 | grow (frame growth, an option) | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, prior, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
+STEP=${1:-all}              # wide | prior | frame288 | grow (frame growth, an option) | refresh | more | binview | evaluate | all (= uncropped, floor, flat, hard, binview, more, refresh, frame288, prior, wide, evaluate; the shipped model) | uncropped, floor, flat, data, train, randomized, finetune (earlier stages)
 HEIGHT_INPUT=${HEIGHT_INPUT:-relative}  # the network input chosen by the ablation in docs/MODEL.md
 
 simulate() {  # name bin workpiece seed scans
@@ -280,16 +280,30 @@ if [[ $STEP == prior || $STEP == all ]]; then
   cp "$DATA/stage11_prior.pt" src/binseg/models/default.pt
 fi
 
-# Stage 15 (session 2026-12-24 #15, docs/MODEL.md "Stage 15"): stage 11 grown to a U-Net of 16 base channels
+# Stage 15 (shipped; session 2026-12-24 #15, docs/MODEL.md "Stage 15"): stage 11 grown to a U-Net of 16 base channels
 # (`train --init-from` with more --base-channels: binseg.network.widen, the same logits at the start), trained 85
-# minutes on stage 11's data framed by today's detection and grid, its last epoch calibrated with the height prior.
-if [[ $STEP == wide ]]; then
+# minutes on stage 11's data framed by today's detection and grid (W, not shipped by its rule), then 30 minutes more
+# with 192 fresh randomized scans (u7b, half with far returns) at a lower rate, its last epoch calibrated with the
+# height prior (W2, shipped by the same rule).
+if [[ $STEP == wide || $STEP == all ]]; then
   FRAME_DATA=("$DATA"/u4/train/* "$DATA"/u3/train/* "$DATA"/rand/box/* "$DATA"/u5/train/* "$DATA"/u6/train/*)
   "$BINSEG" train --view bin "${FRAME_DATA[@]}" --out "$DATA/s15/wide" --init-from "$DATA/stage11_prior.pt" \
     --base-channels 16 --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 2e-4 \
     --seed 9 --max-minutes "${MINUTES15:-85}" --num-threads "${THREADS:-2}"
   "$BINSEG" calibrate --model "$DATA/s15/wide/last.pt" --data "${FRAME_DATA[@]}" --height-priors \
     --out "$DATA/stage15_wide.pt" --no-progress
+  U7B=(plate_holes l_bracket washer channel z_bracket slotted_plate flange mounting_plate gear_shaft random random_flat random_wire)
+  for i in "${!U7B[@]}"; do
+    far=(); [[ $((i % 2)) == 1 ]] && far=(--far-returns yes)
+    randomized "u7b/train/$i-${U7B[$i]}" "${U7B[$i]}" $((3500 + i)) 16 "${far[@]}"
+  done
+  WIDE_DATA=("${FRAME_DATA[@]}" "$DATA"/u7b/train/*)
+  "$BINSEG" train --view bin "${WIDE_DATA[@]}" --out "$DATA/s15/wide2" --init-from "$DATA/s15/wide/last.pt" \
+    --crop-size 160 --gain 0 --tilt 0.1 --noise-std 0.005 --batch-size 12 --no-progress --lr 1e-4 --seed 10 \
+    --max-minutes "${MINUTES16:-30}" --num-threads "${THREADS:-2}"
+  "$BINSEG" calibrate --model "$DATA/s15/wide2/last.pt" --data "${WIDE_DATA[@]}" --height-priors \
+    --out "$DATA/stage15_wide2.pt" --no-progress
+  cp "$DATA/stage15_wide2.pt" src/binseg/models/default.pt
 fi
 
 if [[ $STEP == finetune ]]; then

@@ -311,8 +311,9 @@ def test_init_from_starts_at_the_given_weights(toy_data, tmp_path):
     tuned = train(out=tmp_path / "run_loc", hyper={"base_channels": 4, "levels": 2},
                   **dict(options, init_from=tmp_path / "loc.pt"))
     assert load_checkpoint(tuned).meta["localize"] is True  # fine-tuned from one that does: it does too
+    # Other levels are refused; more base channels grow the start instead (tests/test_widen.py).
     with pytest.raises(InputError, match="has hyperparameters"):
-        train(out=tmp_path / "other", hyper={"base_channels": 8, "levels": 2}, **options)
+        train(out=tmp_path / "other", hyper={"base_channels": 4, "levels": 3}, **options)
 
 
 def test_training_frames_keep_the_trained_frame_and_the_checkpoint_keeps_frame_growth(toy_data, tmp_path):
