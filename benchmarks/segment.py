@@ -110,6 +110,8 @@ def main() -> None:
     parser.add_argument("--skip-load", action="store_true")
     parser.add_argument("--compare-model", type=Path, default=None, metavar="OLD.pt",
                         help="also time this model (e.g. the previous shipped one) in the same run, for the ratio")
+    parser.add_argument("--num-threads", type=int, default=None, metavar="N",
+                        help="network threads of the table's Segmenters (default: binseg's, half the cores)")
     args = parser.parse_args()
 
     from binseg.segment import Segmenter
@@ -127,12 +129,13 @@ def main() -> None:
         for name, track, refine, align in (("", True, True, True), (" detect", False, True, True),
                                            (" plain", True, False, True), (" axes", True, True, False)):
             segmenter = Segmenter.load(args.model, backend=backend, track_bin=track, refine_edges=refine,
-                                       align_grid=align)
+                                       align_grid=align, num_threads=args.num_threads)
             results[backend + name] = time_segmenter(segmenter, points, args.repeats)
     info = segmenter.info
     print(f"model: {info.get('arch')} {info.get('hyper')} frame {segmenter.preprocess_config.frame_size}, "
           f"pixel size rule {segmenter.preprocess_config.pixel_size_rule} from "
-          f"{segmenter.preprocess_config.pixel_size * 1e3:g} mm; median of {args.repeats} runs\n")
+          f"{segmenter.preprocess_config.pixel_size * 1e3:g} mm; median of {args.repeats} runs; network threads "
+          f"{args.num_threads or 'default'}\n")
     stages = list(results["torch"])
     print(f"{'stage (ms)':<16}" + "".join(f"{b:>14}" for b in results))
     for stage in stages:
