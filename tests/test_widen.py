@@ -47,7 +47,7 @@ def test_the_wider_network_gives_the_narrower_ones_logits_in_eval_and_in_trainin
             expected, got = narrow(x), wide(x)
         assert got.shape == expected.shape == (3, 2, 32, 32)
         assert torch.allclose(got, expected, atol=1e-5), (mode, (got - expected).abs().max())
-    # A narrower network with the same width is itself (every share is one).
+    # Widened to its own width, a network is itself (every share is one).
     same = widen_unet(narrow.state_dict(), old_hyper={"base_channels": 4, "levels": levels}, base_channels=4)
     assert all(torch.equal(same[name], tensor) for name, tensor in narrow.state_dict().items())
 
@@ -82,18 +82,13 @@ def test_narrowing_and_separable_networks_are_refused():
 
 def test_train_init_from_a_narrower_unet_widens_it_and_refuses_other_changes(tmp_path):
     pytest.importorskip("lightning")
+    from test_training import write_toy_dataset
+
     from binseg.config import PreprocessConfig
-    from binseg.io.layout import Scan, write_dataset_info, write_scan
     from binseg.network.checkpoint import load_checkpoint, save_checkpoint
-    from binseg.synthetic import make_toy_scene
     from binseg.training import train
 
-    folder = tmp_path / "toy"
-    write_dataset_info(folder, {"name": folder.name, "source": "sim"})
-    for index in range(4):
-        cloud = make_toy_scene(seed=index, bin_size=(0.06, 0.06), wall_height=0.02, wall_thickness=0.003,
-                               num_parts=3, part_size=(0.016, 0.01), dropout=0.1)
-        write_scan(folder, index, Scan(points=cloud.points, labels=cloud.labels, meta={"label_source": "sim"}))
+    folder = write_toy_dataset(tmp_path / "toy", 4)
     preprocess = PreprocessConfig(frame_size=64, pixel_size_rule="fixed", height_input="relative")
     narrow_hyper = {"base_channels": 4, "levels": 2}
     start = _trained_looking(4, 2, in_channels=1).eval()
